@@ -1,0 +1,5 @@
+import sys
+
+from mapsam.cli import main
+
+sys.exit(main())

@@ -1,0 +1,174 @@
+"""Camera geometry: the one place that knows poses, intrinsics and pixel conventions.
+
+Conventions (DESIGN.md): a pose is a 4x4 camera-to-world matrix with OpenCV camera axes (x right,
+y down, z forward); K is 3x3; pixel (u, v) = column, row, with integer coordinates at pixel
+centres; sizes are ``(width, height)``; depth is float32 metres with 0 = no measurement.
+Every function accepts numpy arrays or torch tensors (with any leading batch dimensions) and
+returns the same kind.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import TypeVar
+
+import cv2
+import numpy as np
+import torch
+
+from mapsam.errors import InputError
+
+Array = TypeVar("Array", np.ndarray, torch.Tensor)
+Size = tuple[int, int]
+"""Image size as (width, height), the way people write it: 320x240."""
+
+RIGID_TOLERANCE = 1e-3
+"""How far R^T R may stray from identity (max abs entry) before a pose counts as not rigid."""
+
+
+def parse_size(text: str | Size) -> Size:
+    """'320x240' -> (320, 240); tuples pass through after checking."""
+    if isinstance(text, str):
+        m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+        if not m:
+            raise InputError(f"size {text!r}: expected WIDTHxHEIGHT, e.g. 320x240")
+        size = (int(m.group(1)), int(m.group(2)))
+    else:
+        size = (int(text[0]), int(text[1]))
+    if size[0] <= 0 or size[1] <= 0:
+        raise InputError(f"size {size[0]}x{size[1]}: width and height must be positive")
+    return size
+
+
+def format_size(size: Size) -> str:
+    return f"{size[0]}x{size[1]}"
+
+
+def is_finite_pose(pose: np.ndarray | torch.Tensor) -> bool:
+    """False for the -inf / NaN poses ScanNet uses to mark frames without tracking."""
+    if isinstance(pose, torch.Tensor):
+        return bool(torch.isfinite(pose).all())
+    return bool(np.isfinite(pose).all())
+
+
+def check_pose(pose: np.ndarray, what: str = "pose") -> np.ndarray:
+    """Return ``pose`` as float64 4x4 after checking it is a finite rigid transform.
+
+    Non-finite poses are not errors in a scene (frames are skipped); callers that hold one
+    here have a bug, so it raises like any other bad pose.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise InputError(f"{what}: expected a 4x4 matrix, got shape {pose.shape}")
+    if not is_finite_pose(pose):
+        raise InputError(f"{what}: pose holds inf or NaN")
+    rot = pose[:3, :3]
+    err = np.abs(rot.T @ rot - np.eye(3)).max()
+    if err > RIGID_TOLERANCE or np.linalg.det(rot) < 0:
+        raise InputError(f"{what}: rotation is not orthonormal (|R^T R - I| = {err:.2e})")
+    if np.abs(pose[3] - (0, 0, 0, 1)).max() > RIGID_TOLERANCE:
+        raise InputError(f"{what}: last row must be 0 0 0 1, got {pose[3].tolist()}")
+    return pose
+
+
+def check_intrinsics(K: np.ndarray, what: str = "intrinsics") -> np.ndarray:
+    """Return ``K`` as float64 3x3 after checking it is a finite pinhole matrix."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape == (4, 4):
+        K = K[:3, :3]
+    if K.shape != (3, 3):
+        raise InputError(f"{what}: expected a 3x3 (or 4x4) matrix, got shape {K.shape}")
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"{what}: focal lengths must be finite and positive, got {K.tolist()}")
+    return K
+
+
+def scale_intrinsics(K: Array, from_size: Size, to_size: Size) -> Array:
+    """Intrinsics of an image resized from ``from_size`` to ``to_size`` (both (w, h)).
+
+    Pixel centres sit at integer coordinates, so a resize by s maps u to (u + 0.5) s - 0.5;
+    this is what area and bilinear resampling (align_corners=False) do to the image.
+    """
+    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
+    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+    if isinstance(K, torch.Tensor):
+        return torch.as_tensor(S, dtype=K.dtype, device=K.device) @ K
+    return S @ np.asarray(K, dtype=np.float64)
+
+
+def invert_pose(pose: Array) -> Array:
+    """Inverse of rigid transforms (..., 4, 4) without a general matrix inverse."""
+    rot, t = pose[..., :3, :3], pose[..., :3, 3:]
+    rot_t = rot.transpose(-1, -2) if isinstance(pose, torch.Tensor) else np.swapaxes(rot, -1, -2)
+    out = pose * 0
+    out[..., :3, :3] = rot_t
+    out[..., :3, 3:] = -(rot_t @ t)
+    out[..., 3, 3] = 1
+    return out
+
+
+def transform_points(points: Array, pose: Array) -> Array:
+    """Apply 4x4 transforms (..., 4, 4) to points (..., N, 3)."""
+    return points @ pose[..., :3, :3].swapaxes(-1, -2) + pose[..., None, :3, 3]
+
+
+def pixel_grid(width: int, height: int, like: Array) -> tuple[Array, Array]:
+    """(u, v) coordinates of every pixel, each (height, width), of the same kind as ``like``."""
+    if isinstance(like, torch.Tensor):
+        v, u = torch.meshgrid(
+            torch.arange(height, dtype=like.dtype, device=like.device),
+            torch.arange(width, dtype=like.dtype, device=like.device),
+            indexing="ij",
+        )
+        return u, v
+    v, u = np.mgrid[0:height, 0:width].astype(like.dtype)
+    return u, v
+
+
+def backproject(depth: Array, K: Array, pose: Array | None = None) -> Array:
+    """Depth (..., H, W) -> 3-D points (..., H, W, 3) in the camera frame, or world if ``pose``.
+
+    Pixels with depth 0 give the camera centre; mask them with ``depth > 0``.
+    """
+    h, w = depth.shape[-2:]
+    u, v = pixel_grid(w, h, depth)
+    K = K[..., None, None, :, :]
+    x = (u - K[..., 0, 2]) / K[..., 0, 0] * depth
+    y = (v - K[..., 1, 2]) / K[..., 1, 1] * depth
+    stack = torch.stack if isinstance(depth, torch.Tensor) else np.stack
+    points = stack([x, y, depth], -1)
+    if pose is None:
+        return points
+    flat = points.reshape(*points.shape[:-3], h * w, 3)
+    return transform_points(flat, pose).reshape(points.shape)
+
+
+def project(points: Array, K: Array, pose: Array | None = None) -> tuple[Array, Array]:
+    """World (or camera, if ``pose`` is None) points (..., N, 3) -> pixels (..., N, 2) and depth.
+
+    ``pose`` is camera-to-world. Points behind the camera get depth <= 0; their pixel
+    coordinates are meaningless, so callers mask them with ``z > 0``.
+    """
+    if pose is not None:
+        points = transform_points(points, invert_pose(pose))
+    z = points[..., 2]
+    safe = torch.where(z > 0, z, 1) if isinstance(z, torch.Tensor) else np.where(z > 0, z, 1)
+    u = K[..., None, 0, 0] * points[..., 0] / safe + K[..., None, 0, 2]
+    v = K[..., None, 1, 1] * points[..., 1] / safe + K[..., None, 1, 2]
+    stack = torch.stack if isinstance(points, torch.Tensor) else np.stack
+    return stack([u, v], -1), z
+
+
+def warp_to_intrinsics(
+    image: np.ndarray, K_src: np.ndarray, K_dst: np.ndarray, dst_size: Size, nearest: bool
+) -> np.ndarray:
+    """Resample an image into another pinhole camera at the same pose.
+
+    Two cameras sharing a centre differ by the pixel map K_src K_dst^-1, whatever the depth, so
+    ScanNet's depth image (own intrinsics) is brought into the colour camera exactly this way.
+    Depth and labels take ``nearest`` so that no value is invented between surfaces; outside
+    the source image the result is 0 (no measurement / unknown).
+    """
+    M = (np.asarray(K_src, dtype=np.float64) @ np.linalg.inv(K_dst))[:2]
+    flags = (cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP
+    return cv2.warpAffine(image, M, dst_size, flags=flags, borderMode=cv2.BORDER_CONSTANT)

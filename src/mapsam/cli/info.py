@@ -1,0 +1,67 @@
+"""``mapsam info SCENE``: what a scene holds, before any work is spent on it."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from mapsam.cli.common import add_scene_arguments, print_json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("info", help="summarise a ScanNet-layout scene (frames, poses, sizes, GT)")
+    p.add_argument("scene", help="scene folder (ScanNet layout)")
+    add_scene_arguments(p)
+    p.add_argument("--every", type=int, default=1, help="take every k-th frame (default: 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=run)
+
+
+def scene_summary(scene, every: int = 1) -> dict:
+    """Counts, sizes and the GT class histogram (pixels at the working size, valid frames)."""
+    from mapsam import labels as nyu40
+    from mapsam.camera import format_size
+    from mapsam.data.selection import select_frames
+    from mapsam.progress import progress
+
+    sel = select_frames(scene, every=every)
+    hist = np.zeros(nyu40.NUM_CLASSES + 1, dtype=np.int64)
+    for i in progress(sel.valid, "GT histogram"):
+        hist += np.bincount(scene.read_gt(i).ravel(), minlength=len(hist))
+    return {
+        "scene": str(scene.root),
+        "label_space": scene.label_space,
+        "frames_total": len(scene),
+        "every": every,
+        "frames_selected": len(sel.frames) + len(sel.skipped_pose),
+        "frames_with_pose": len(sel.frames),
+        "skipped_poses": len(sel.skipped_pose),
+        "valid_frames": len(sel.valid),
+        "evaluation_frames": len(sel.evaluation),
+        "validation_frames": len(sel.validation),
+        "color_size": format_size(scene.color_size),
+        "depth_size": format_size(scene.depth_size),
+        "working_size": format_size(scene.working_size),
+        "gt_class_pixels": {nyu40.NAMES[c]: int(hist[c]) for c in np.flatnonzero(hist[1:]) + 1},
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapsam.data.scannet import Scene
+
+    scene = Scene(args.scene, size=args.size, label_map=args.label_map)
+    summary = scene_summary(scene, every=args.every)
+    if args.json:
+        print_json(summary)
+        return 0
+    width = max(len(k) for k in summary)
+    for key, value in summary.items():
+        if key != "gt_class_pixels":
+            print(f"{key:<{width}}  {value}")
+    total = sum(summary["gt_class_pixels"].values()) or 1
+    print("GT classes (share of labelled pixels):")
+    ranked = sorted(summary["gt_class_pixels"].items(), key=lambda kv: -kv[1])
+    for name, count in ranked:
+        print(f"  {name:<16} {100 * count / total:6.2f}%  {'#' * round(40 * count / total)}")
+    return 0

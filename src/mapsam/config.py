@@ -1,0 +1,142 @@
+"""Dataclass configs as the single source of truth for defaults, the CLI and the run record.
+
+A stage declares its settings once, as a dataclass whose fields carry help text
+(:func:`option`); :func:`add_arguments` turns it into command-line flags, :func:`from_args`
+back into the dataclass, and :func:`to_dict` into the JSON saved beside every output.
+Nested dataclass fields are flattened into the same flag namespace (names must not collide).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+from mapsam.camera import format_size, parse_size
+
+C = TypeVar("C")
+
+
+def option(default: Any, help: str, choices: tuple | None = None, **kw: Any) -> Any:
+    """A dataclass field with CLI help (and optional choices)."""
+    meta = {"help": help, "choices": choices}
+    if isinstance(default, list | dict):
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta, **kw)
+
+
+def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return args[0], True
+    return tp, False
+
+
+def _parser_for(tp: Any) -> Any:
+    if tp is tuple[int, int]:
+        return parse_size
+    if typing.get_origin(tp) is typing.Literal:
+        return type(typing.get_args(tp)[0])
+    return tp
+
+
+def _walk(cls: type) -> typing.Iterator[tuple[dataclasses.Field, Any]]:
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from _walk(tp)
+        else:
+            yield f, tp
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """Add a ``--flag`` for every (nested) field of ``cls`` except those in ``skip``."""
+    group = parser.add_argument_group(cls.__name__)
+    for f, tp in _walk(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        inner, _ = _unwrap_optional(tp)
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        shown = format_size(default) if inner is tuple[int, int] and default else default
+        help_text = f"{f.metadata.get('help', '')} (default: {shown})"
+        choices = f.metadata.get("choices")
+        if typing.get_origin(inner) is typing.Literal:
+            choices = typing.get_args(inner)
+        if inner is bool:
+            group.add_argument(
+                flag,
+                dest=f.name,
+                action=argparse.BooleanOptionalAction,
+                default=default,
+                help=help_text,
+            )
+        elif typing.get_origin(inner) is list:
+            elem = typing.get_args(inner)[0]
+            group.add_argument(
+                flag,
+                dest=f.name,
+                type=_parser_for(elem),
+                nargs="*",
+                default=default,
+                help=help_text,
+            )
+        else:
+            group.add_argument(
+                flag,
+                dest=f.name,
+                type=_parser_for(inner),
+                default=default,
+                choices=choices,
+                help=help_text,
+            )
+
+
+def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any]) -> C:
+    """Build ``cls`` (and its nested configs) from parsed flags or a dict saved by to_dict.
+
+    Keys that are missing keep the dataclass default, so adding a field never breaks an old
+    run record.
+    """
+    values = vars(ns) if isinstance(ns, argparse.Namespace) else ns
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            nested = values.get(f.name) if isinstance(values.get(f.name), dict) else values
+            kwargs[f.name] = from_args(tp, nested)
+        elif f.name in values:
+            value = values[f.name]
+            inner, _ = _unwrap_optional(tp)
+            if value is not None and inner is tuple[int, int]:
+                value = parse_size(value if isinstance(value, str) else tuple(value))
+            elif value is not None and inner is Path:
+                value = Path(value)
+            kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a config (paths as strings, tuples as lists), nesting kept."""
+
+    def convert(v: Any) -> Any:
+        if isinstance(v, Path):
+            return str(v)
+        if isinstance(v, tuple | list):
+            return [convert(x) for x in v]
+        if isinstance(v, dict):
+            return {k: convert(x) for k, x in v.items()}
+        return v
+
+    return {
+        f.name: to_dict(getattr(cfg, f.name))
+        if dataclasses.is_dataclass(getattr(cfg, f.name))
+        else convert(getattr(cfg, f.name))
+        for f in dataclasses.fields(cfg)
+    }

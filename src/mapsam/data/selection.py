@@ -1,0 +1,54 @@
+"""Which frames a stage uses: every k-th, tracked poses only, and the evaluation split."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from mapsam.camera import is_finite_pose
+from mapsam.data.scannet import Scene
+
+EVAL_FRACTION = 0.8
+"""The protocol evaluates on the first 80% of valid frames; the rest validate adaptation."""
+
+
+@dataclass(frozen=True)
+class FrameSelection:
+    """Frame ids of a scene, by role. ``frames`` have finite poses; ``valid`` also have GT."""
+
+    frames: list[int]
+    skipped_pose: list[int]
+    valid: list[int]
+    evaluation: list[int]
+    validation: list[int]
+
+    def to_dict(self) -> dict[str, list[int]]:
+        return asdict(self)
+
+
+def split_valid(valid: list[int], eval_fraction: float = EVAL_FRACTION) -> tuple[list, list]:
+    """First ``eval_fraction`` of the valid frames (rounded) and the rest, in frame order."""
+    n_eval = round(len(valid) * eval_fraction)
+    return valid[:n_eval], valid[n_eval:]
+
+
+def select_frames(
+    scene: Scene, every: int = 1, eval_fraction: float = EVAL_FRACTION, read_gt: bool = True
+) -> FrameSelection:
+    """Take every ``every``-th frame, skip non-finite poses, and split frames with GT.
+
+    A frame is valid for evaluation when its GT labels at least one pixel; reading GT costs
+    a PNG decode per frame, so ``read_gt=False`` skips it (no valid frames then).
+    """
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    frames, skipped = [], []
+    for i in scene.frame_ids[::every]:
+        (frames if is_finite_pose(scene.read_pose(i)) else skipped).append(i)
+    valid = []
+    if read_gt and scene.has_gt:
+        for i in frames:
+            gt = scene.read_gt(i)
+            if gt is not None and gt.any():
+                valid.append(i)
+    evaluation, validation = split_valid(valid, eval_fraction)
+    return FrameSelection(frames, skipped, valid, evaluation, validation)

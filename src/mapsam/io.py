@@ -1,0 +1,115 @@
+"""File reading and writing with clear errors and atomic replacement.
+
+Every writer goes through :func:`atomic_path`: data lands in a temporary file beside the target
+and is renamed over it only when complete, so an interrupted run never leaves a half-written
+file that a resumed run would trust.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from mapsam.errors import InputError
+
+cv2.setNumThreads(1)  # frames are small; thread start-up costs more than it saves on 2 cores
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path to write to; it replaces ``path`` when the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Write an RGB (HxWx3 uint8) or single-channel (uint8 / uint16) image; format from suffix."""
+    path = Path(path)
+    if image.ndim == 3:
+        image = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR)
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if path.suffix in (".jpg", ".jpeg") else []
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(path.suffix, image, params)
+        if not ok:
+            raise InputError(f"{path}: could not encode a {image.dtype} {image.shape} image")
+        tmp.write_bytes(buf.tobytes())
+
+
+def _read(path: Path, flags: int) -> np.ndarray:
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    image = cv2.imdecode(data, flags) if data.size else None
+    if image is None:
+        raise InputError(f"{path}: not a readable image (empty or corrupt)")
+    return image
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """Read a colour image as HxWx3 uint8 RGB."""
+    image = _read(Path(path), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_single_channel(path: str | Path, dtypes: tuple[type, ...], what: str) -> np.ndarray:
+    """Read a one-channel image whose dtype must be one of ``dtypes`` (e.g. uint16 depth)."""
+    path = Path(path)
+    image = _read(path, cv2.IMREAD_UNCHANGED)
+    if image.ndim != 2:
+        raise InputError(f"{path}: {what} must be a single-channel image, got shape {image.shape}")
+    if image.dtype not in dtypes:
+        names = " or ".join(np.dtype(d).name for d in dtypes)
+        raise InputError(f"{path}: {what} must be {names}, got {image.dtype}")
+    return image
+
+
+def read_matrix(path: str | Path, shape: tuple[int, int], what: str) -> np.ndarray:
+    """Read a whitespace-separated text matrix (ScanNet poses and intrinsics)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {what} file not found")
+    try:
+        values = np.array(path.read_text().split(), dtype=np.float64)
+    except ValueError as e:
+        raise InputError(f"{path}: {what} does not parse as numbers ({e})") from None
+    if values.size != shape[0] * shape[1]:
+        raise InputError(
+            f"{path}: {what} must hold {shape[0]}x{shape[1]} numbers, found {values.size}"
+        )
+    return values.reshape(shape)
+
+
+def write_matrix(path: str | Path, matrix: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, matrix, fmt="%.9g")
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: str | Path, what: str = "JSON file") -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {what} not found")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: {what} is not valid JSON ({e})") from None
