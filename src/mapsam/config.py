@@ -37,7 +37,7 @@ def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
 
 
 def _parser_for(tp: Any) -> Any:
-    if tp is tuple[int, int]:
+    if tp == tuple[int, int]:
         return parse_size
     if typing.get_origin(tp) is typing.Literal:
         return type(typing.get_args(tp)[0])
@@ -63,7 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
         flag = "--" + f.name.replace("_", "-")
         inner, _ = _unwrap_optional(tp)
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        shown = format_size(default) if inner is tuple[int, int] and default else default
+        shown = format_size(default) if inner == tuple[int, int] and default else default
         help_text = f"{f.metadata.get('help', '')} (default: {shown})"
         choices = f.metadata.get("choices")
         if typing.get_origin(inner) is typing.Literal:
@@ -114,7 +114,7 @@ def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any]) -> C:
         elif f.name in values:
             value = values[f.name]
             inner, _ = _unwrap_optional(tp)
-            if value is not None and inner is tuple[int, int]:
+            if value is not None and inner == tuple[int, int]:
                 value = parse_size(value if isinstance(value, str) else tuple(value))
             elif value is not None and inner is Path:
                 value = Path(value)

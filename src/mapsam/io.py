@@ -96,8 +96,10 @@ def read_matrix(path: str | Path, shape: tuple[int, int], what: str) -> np.ndarr
 
 
 def write_matrix(path: str | Path, matrix: np.ndarray) -> None:
+    """Write a text matrix with the shortest digits that read back to the same floats."""
+    rows = (" ".join(repr(float(x)) for x in row) for row in np.atleast_2d(matrix))
     with atomic_path(path) as tmp:
-        np.savetxt(tmp, matrix, fmt="%.9g")
+        tmp.write_text("\n".join(rows) + "\n")
 
 
 def write_json(path: str | Path, obj: Any) -> None:

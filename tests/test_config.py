@@ -1,0 +1,44 @@
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from mapsam.config import add_arguments, from_args, option, to_dict
+
+
+@dataclass
+class Inner:
+    voxel: float = option(0.05, "voxel size in metres")
+    mode: Literal["calc", "grid"] = option("calc", "prompting")
+
+
+@dataclass
+class Outer:
+    size: tuple[int, int] = option((320, 240), "working size")
+    every: int = option(1, "every k-th frame")
+    fp16: bool = option(False, "half precision")
+    out: Path | None = option(None, "output folder")
+    classes: list[int] = option([1, 2], "class ids")
+    inner: Inner = field(default_factory=Inner)
+
+
+def test_flags_defaults_and_round_trip():
+    p = argparse.ArgumentParser()
+    add_arguments(p, Outer)
+    cfg = from_args(Outer, p.parse_args([]))
+    assert cfg == Outer()
+    cfg = from_args(Outer, p.parse_args(
+        ["--size", "640x480", "--every", "3", "--fp16", "--voxel", "0.03", "--mode", "grid",
+         "--out", "x", "--classes", "5"]))  # fmt: skip
+    assert cfg.size == (640, 480) and cfg.every == 3 and cfg.fp16 and cfg.out == Path("x")
+    assert cfg.inner == Inner(0.03, "grid") and cfg.classes == [5]
+    record = to_dict(cfg)
+    assert record["size"] == [640, 480] and record["inner"]["voxel"] == 0.03
+    assert from_args(Outer, record) == cfg, "a saved run record rebuilds the same config"
+
+
+def test_help_shows_defaults():
+    p = argparse.ArgumentParser()
+    add_arguments(p, Outer)
+    text = p.format_help()
+    assert "voxel size in metres (default: 0.05)" in text and "(default: 320x240)" in text
