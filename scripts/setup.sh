@@ -10,3 +10,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip==25.3 >/dev/null 2>&1 || true
 .venv/bin/python -m pip install --quiet -e ".[test]"
+bash scripts/fetch_models.sh

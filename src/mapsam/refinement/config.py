@@ -1,0 +1,155 @@
+"""Refinement settings: the thesis' preset strings and the fields they stand for.
+
+A preset such as ``erd+nWm+Ns`` (the thesis' recommended baseline) names one option per
+category (thesis 4.3); :func:`parse_preset` turns it into field values. :class:`RefineConfig`
+holds the preset plus optional per-field overrides (``None`` = take the preset's value), and
+:meth:`RefineConfig.options` resolves the two into the concrete :class:`StrategyOptions` the
+strategies run with. Options outside the thesis (mask rejection, map confidence, a prompt cap)
+are plain fields, all off by default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from mapsam import labels as nyu40
+from mapsam.camera import Size
+from mapsam.config import option
+from mapsam.errors import InputError
+
+WALL, FLOOR = nyu40.ID["wall"], nyu40.ID["floor"]
+DEFAULT_PRESET = "erd+nWm+Ns"
+
+Fill = Literal["erd", "max"]
+Centroid = Literal["normal", "ib"]
+PromptType = Literal["normal", "obb", "op"]
+
+
+@dataclass(frozen=True)
+class StrategyOptions:
+    """The resolved thesis options (defaults = the thesis' "Normal" choice of each category)."""
+
+    fill: Fill = "erd"
+    """Pixels no mask covers: ``erd`` inherit the pseudo-label, ``max`` surroundings' majority."""
+    centroid: Centroid = "normal"
+    """``normal`` centroid snapped onto the component, ``ib`` largest inscribed rectangle centre."""
+    drop_small: bool = False
+    """``Ns``: do not prompt components under ``min_area_fraction`` of the image."""
+    drop_multi_label: bool = False
+    """``Nm``: do not prompt components whose region covers other labels."""
+    exclude_classes: tuple[int, ...] = ()
+    """``nW`` (wall) / ``nWF`` (wall, floor): classes never prompted."""
+    direct_classes: tuple[int, ...] = ()
+    """``nWm`` / ``nWFm``: classes whose masks take the prompt's class, painted first."""
+    prompt: PromptType = "normal"
+    """``normal`` centroid + box, ``obb`` box only, ``op`` point only."""
+
+
+# token -> (field, value), in the order the thesis writes them; a preset sets a field once
+PRESET_TOKENS: dict[str, tuple[str, Any]] = {
+    "erd": ("fill", "erd"),
+    "max": ("fill", "max"),
+    "nw": ("exclude_classes", (WALL,)),
+    "nwf": ("exclude_classes", (WALL, FLOOR)),
+    "nwm": ("direct_classes", (WALL,)),
+    "nwfm": ("direct_classes", (WALL, FLOOR)),
+    "ns": ("drop_small", True),
+    "nm": ("drop_multi_label", True),
+    "ib": ("centroid", "ib"),
+    "obb": ("prompt", "obb"),
+    "op": ("prompt", "op"),
+}
+_SPELLING = {"nw": "nW", "nwf": "nWF", "nwm": "nWm", "nwfm": "nWFm", "ns": "Ns", "nm": "Nm"}
+
+
+def parse_preset(preset: str) -> dict[str, Any]:
+    """``'erd+nWm+Ns'`` -> ``{'fill': 'erd', 'direct_classes': (1,), 'drop_small': True}``.
+
+    Tokens are case-insensitive and joined by ``+``; ``normal`` stands for a category's default
+    and sets nothing. Unknown tokens and two values for one field are errors.
+    """
+    fields: dict[str, Any] = {}
+    for raw in preset.split("+"):
+        token = raw.strip().lower()
+        if token in ("", "normal"):
+            continue
+        if token not in PRESET_TOKENS:
+            known = ", ".join(_SPELLING.get(t, t) for t in PRESET_TOKENS)
+            raise InputError(f"preset {preset!r}: unknown option {raw.strip()!r} (known: {known})")
+        name, value = PRESET_TOKENS[token]
+        if name in fields and fields[name] != value:
+            raise InputError(f"preset {preset!r}: two choices for {name} ({raw.strip()!r})")
+        fields[name] = value
+    return fields
+
+
+def preset_string(options: StrategyOptions) -> str:
+    """The canonical preset that resolves to ``options`` (inverse of :func:`parse_preset`).
+
+    Class lists that no token names (e.g. ``exclude_classes=(5,)``) do not appear; run records
+    keep the fields as well.
+    """
+    defaults = StrategyOptions()
+    tokens = []
+    for token, (name, value) in PRESET_TOKENS.items():
+        current = getattr(options, name)
+        if current == value and (current != getattr(defaults, name) or token == "erd"):
+            tokens.append(_SPELLING.get(token, token))
+    return "+".join(tokens)
+
+
+@dataclass
+class RefineConfig:
+    """How to refine a pseudo-label with SAM (``mapsam refine`` flags and run record)."""
+
+    strategy: Literal["calc", "grid"] = option("calc", "prompting: calculated or point grid")
+    preset: str = option(DEFAULT_PRESET, "thesis options joined by '+', e.g. erd+nWm+Ns")
+    fill: Fill | None = option(None, "override the preset's fill: erd or max")
+    centroid: Centroid | None = option(None, "override the preset's centroid: normal or ib")
+    drop_small: bool | None = option(None, "override Ns (drop small components)")
+    drop_multi_label: bool | None = option(None, "override Nm (drop multi-label components)")
+    exclude_classes: list[int] | None = option(None, "override nW/nWF: NYU40 ids never prompted")
+    direct_classes: list[int] | None = option(
+        None, "override nWm/nWFm: NYU40 ids whose masks take the prompt's class"
+    )
+    prompt: PromptType | None = option(None, "override the prompt type: normal, obb or op")
+    dilation: int = option(7, "side of the square kernel that groups a class into components")
+    min_area_fraction: float = option(0.001, "Ns: smallest component prompted, share of image")
+    multi_label_tolerance: float = option(0.01, "Nm: share of other labels a region may hold")
+    grid_spacing: int | None = option(None, "grid: pixels between points (default width // 10)")
+    sam_size: Size | None = option(None, "SAM input WIDTHxHEIGHT (default: the pseudo-label's)")
+    max_prompts: int | None = option(None, "calc: prompt only the N largest components")
+    min_predicted_iou: float | None = option(None, "reject masks SAM scores below this")
+    min_component_coverage: float | None = option(
+        None, "calc: reject masks covering less than this share of their component"
+    )
+    min_majority_share: float | None = option(
+        None, "reject masks whose label holds less than this share of the pseudo-label under them"
+    )
+    confidence_threshold: float | None = option(
+        None, "with a map confidence: SAM may change only pixels below this confidence"
+    )
+
+    def __post_init__(self) -> None:
+        parse_preset(self.preset)
+        for name in ("exclude_classes", "direct_classes"):
+            for c in getattr(self, name) or ():
+                if not 1 <= c <= nyu40.NUM_CLASSES:
+                    raise InputError(f"{name}: {c} is not an NYU40 id (1..{nyu40.NUM_CLASSES})")
+        if self.dilation < 1:
+            raise InputError(f"dilation must be >= 1, got {self.dilation}")
+        if self.grid_spacing is not None and self.grid_spacing < 1:
+            raise InputError(f"grid_spacing must be >= 1, got {self.grid_spacing}")
+        if self.max_prompts is not None and self.max_prompts < 1:
+            raise InputError(f"max_prompts must be >= 1, got {self.max_prompts}")
+
+    def options(self) -> StrategyOptions:
+        """The preset with every non-None override applied."""
+        values = parse_preset(self.preset)
+        for f in dataclasses.fields(StrategyOptions):
+            override = getattr(self, f.name)
+            if override is not None:
+                values[f.name] = tuple(override) if isinstance(override, list) else override
+        return StrategyOptions(**values)
