@@ -20,6 +20,8 @@ import numpy as np
 
 from mapsam.errors import InputError
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 cv2.setNumThreads(1)  # frames are small; thread start-up costs more than it saves on 2 cores
 
 
@@ -32,6 +34,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

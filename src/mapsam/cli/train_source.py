@@ -1,0 +1,54 @@
+"""``mapsam train-source SCENES... --out CKPT``: train the source DeepLabV3 on scenes with GT."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.config import add_arguments
+    from mapsam.segmentation.config import SourceConfig
+
+    p = sub.add_parser(
+        "train-source",
+        help="train DeepLabV3 on scenes with GT (resumable; config and metrics beside CKPT)",
+    )
+    p.add_argument("scenes", nargs="+", help="training scene folders (ScanNet layout, with GT)")
+    p.add_argument("--out", required=True, help="checkpoint to write (its record: CKPT.json)")
+    p.add_argument(
+        "--val",
+        nargs="*",
+        default=[],
+        help="validation scene folders (default: the last 20%% of each training scene's frames)",
+    )
+    p.add_argument(
+        "--label-map",
+        default=None,
+        help="ScanNet's scannetv2-labels.combined.tsv, for scenes whose GT holds raw ScanNet ids",
+    )
+    add_arguments(p, SourceConfig)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapsam.config import from_args
+    from mapsam.segmentation.config import SourceConfig
+    from mapsam.segmentation.train import summary_path, train_source
+
+    cfg = from_args(SourceConfig, args)
+
+    def report(entry: dict) -> None:
+        val = entry.get("val_miou")
+        print(
+            f"epoch {entry['epoch']}/{cfg.train.epochs}: loss {entry['loss']:.3f}"
+            + (f", val mIoU {val:.1f}" if val is not None else "")
+            + f" ({entry['seconds']:.0f} s)",
+            flush=True,
+        )
+
+    result = train_source(args.scenes, args.out, cfg, args.val, args.label_map, on_epoch=report)
+    if result.resumed_from == cfg.train.epochs:
+        print(f"{args.out}: already trained with this config (delete it to train again)")
+    print(f"checkpoint {args.out}; config and metrics in {summary_path(Path(args.out))}")
+    return 0

@@ -1,0 +1,64 @@
+"""The segmentation stage's settings, as dataclasses (CLI flags and run records come from these).
+
+Kept free of torchvision and model code so that registering CLI commands stays fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+from mapsam.camera import Size
+from mapsam.config import option
+
+BACKBONES = ("efficientnet_lite0", "mobilenet_v3_large", "resnet101")
+DEFAULT_BACKBONE = "efficientnet_lite0"
+"""The only backbone with pretrained (ImageNet) weights obtainable here."""
+
+
+@dataclass
+class AugmentConfig:
+    """Geometric and photometric augmentation of training frames (Liu et al.'s settings)."""
+
+    rotate_deg: float = option(10.0, "random rotation range +- degrees (0 = off)")
+    flip: float = option(0.5, "probability of a horizontal flip")
+    brightness: float = option(0.3, "colour jitter: brightness factor range +-")
+    contrast: float = option(0.3, "colour jitter: contrast factor range +-")
+    saturation: float = option(0.3, "colour jitter: saturation factor range +-")
+    hue: float = option(0.05, "colour jitter: hue shift range +- (fraction of the hue circle)")
+
+
+@dataclass
+class TrainConfig:
+    """How the network is optimised."""
+
+    epochs: int = option(8, "passes over the training frames")
+    batch_size: int = option(8, "frames per step (>= 2: the ASPP pooling branch has batch norm)")
+    lr: float = option(1e-3, "peak learning rate (decays with the poly schedule)")
+    optimizer: Literal["adam", "sgd"] = option("adam", "optimizer (sgd: momentum 0.9)")
+    weight_decay: float = option(1e-4, "weight decay")
+    poly_power: float = option(0.9, "poly schedule: lr * (1 - step / steps) ** power")
+    loss: Literal["balanced", "plain"] = option(
+        "balanced", "cross entropy weighted by 1 / ln(1.02 + class share), or unweighted"
+    )
+    seed: int = option(0, "seed of initialisation, order and augmentation")
+    device: str = option("auto", "auto, cpu, cuda or cuda:N")
+    workers: int = option(0, "data loader processes (0 = in the training process)")
+
+
+RUNTIME_FIELDS = ("device", "workers")
+"""TrainConfig fields that do not change what a run computes, so a resume may change them."""
+
+
+@dataclass
+class SourceConfig:
+    """Source training: which model, at which size, on which frames, and how it is trained."""
+
+    backbone: str = option(DEFAULT_BACKBONE, "network backbone", choices=BACKBONES)
+    size: Size = option((320, 240), "working resolution WIDTHxHEIGHT of training and validation")
+    every: int = option(1, "take every k-th frame of each scene")
+    pretrained: bool = option(True, "start from the embedded ImageNet weights (efficientnet)")
+    half: bool = option(False, "store the final weights as float16 (half the file size)")
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)

@@ -1,0 +1,160 @@
+"""Training samples: frames of Scene folders with their labels, and the augmentation.
+
+A sample is a frame of a scene plus where its labels come from: the scene's GT (source
+training) or a folder of label PNGs named ``<frame_id>.png`` (pseudo / refined labels for
+adaptation), so source training and continual adaptation share one dataset. Augmentation
+(Liu et al.'s: rotation +-10 deg, horizontal flip 0.5, colour jitter 0.3/0.3/0.3/0.05) moves
+image and labels together (labels by nearest neighbour, 0 = ignored where rotation leaves no
+pixel). Its randomness is drawn from (seed, epoch, sample index) alone, so the same run gives the
+same images whatever the order, the worker count or a resume in between.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from torchvision.transforms import InterpolationMode
+from torchvision.transforms.v2 import functional as TF
+
+from mapsam import labels as nyu40
+from mapsam.data.scannet import Scene
+from mapsam.data.selection import select_frames
+from mapsam.errors import InputError
+from mapsam.io import read_single_channel
+from mapsam.segmentation.config import AugmentConfig
+from mapsam.segmentation.model import to_input
+
+IGNORE_INDEX = -1
+"""Target value of unknown pixels (NYU40 id 0) in the loss."""
+
+
+@dataclass(frozen=True)
+class LabelledFrame:
+    """One training frame: ``labels`` is a NYU40 label PNG, or None for the scene's GT."""
+
+    scene: Scene
+    frame_id: int
+    labels: Path | None = None
+
+
+def scene_frames(
+    scene: Scene,
+    frame_ids: Sequence[int] | None = None,
+    label_dir: str | Path | None = None,
+) -> list[LabelledFrame]:
+    """Samples of ``scene``: the given frames (default: its valid GT frames), labels from GT or
+    from ``label_dir/<frame_id>.png``."""
+    if frame_ids is None:
+        frame_ids = select_frames(scene).valid
+    folder = Path(label_dir) if label_dir is not None else None
+    return [
+        LabelledFrame(scene, i, folder / f"{i}.png" if folder is not None else None)
+        for i in frame_ids
+    ]
+
+
+def read_labels(sample: LabelledFrame) -> np.ndarray:
+    """NYU40 labels of a sample at its scene's working size."""
+    if sample.labels is None:
+        gt = sample.scene.read_gt(sample.frame_id)
+        if gt is None:
+            raise InputError(f"{sample.scene.root}: frame {sample.frame_id} has no GT labels")
+        return gt
+    labels = nyu40.check_label_image(
+        read_single_channel(sample.labels, (np.uint8,), "label image"), str(sample.labels)
+    )
+    size = sample.scene.working_size
+    if (labels.shape[1], labels.shape[0]) != size:
+        raise InputError(
+            f"{sample.labels}: labels are {labels.shape[1]}x{labels.shape[0]}, "
+            f"the scene's working size is {size[0]}x{size[1]}"
+        )
+    return labels
+
+
+def augment(
+    rgb: torch.Tensor, labels: torch.Tensor, cfg: AugmentConfig, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Augment a (3,H,W) uint8 image and its (H,W) uint8 labels with the same transform."""
+    labels = labels[None]
+    if rng.random() < cfg.flip:
+        rgb, labels = rgb.flip(-1), labels.flip(-1)
+    if cfg.rotate_deg > 0:
+        angle = float(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg))
+        rgb = TF.rotate(rgb, angle, InterpolationMode.BILINEAR, fill=0)
+        labels = TF.rotate(labels, angle, InterpolationMode.NEAREST, fill=nyu40.UNKNOWN)
+    # Like torchvision's ColorJitter: each factor drawn from its range, applied in random order.
+    jitters = [
+        (TF.adjust_brightness, 1 + rng.uniform(-cfg.brightness, cfg.brightness)),
+        (TF.adjust_contrast, 1 + rng.uniform(-cfg.contrast, cfg.contrast)),
+        (TF.adjust_saturation, 1 + rng.uniform(-cfg.saturation, cfg.saturation)),
+        (TF.adjust_hue, rng.uniform(-cfg.hue, cfg.hue)),
+    ]
+    for k in rng.permutation(len(jitters)):
+        fn, factor = jitters[k]
+        rgb = fn(rgb, float(factor))
+    return rgb, labels[0]
+
+
+class SegmentationDataset(Dataset):
+    """Frames as (normalised image (3,H,W) float, target (H,W) int64 with -1 = ignore).
+
+    ``cache`` keeps decoded frames in memory (230 kB per 320x240 frame), since decoding and
+    resizing would otherwise be repeated every epoch. Call :meth:`set_epoch` before each epoch
+    so that augmentation differs between epochs.
+    """
+
+    def __init__(
+        self,
+        samples: Sequence[LabelledFrame],
+        augmentation: AugmentConfig | None = None,
+        seed: int = 0,
+        cache: bool = True,
+    ) -> None:
+        if not samples:
+            raise InputError("no training frames (no frame with labels was selected)")
+        self.samples = list(samples)
+        self.augmentation = augmentation
+        self.seed = seed
+        self.epoch = 0
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def raw(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (H,W,3) uint8 and NYU40 labels (H,W) uint8, unaugmented."""
+        if self._cache is not None and index in self._cache:
+            return self._cache[index]
+        s = self.samples[index]
+        item = (s.scene.read_rgb(s.frame_id), read_labels(s))
+        if item[0].shape[:2] != item[1].shape:
+            raise InputError(f"{s.scene.root}: frame {s.frame_id}: image and labels differ in size")
+        if self._cache is not None:
+            self._cache[index] = item
+        return item
+
+    def class_pixels(self) -> np.ndarray:
+        """Labelled pixels per NYU40 id (length 41) over all samples, unaugmented."""
+        counts = np.zeros(nyu40.NUM_CLASSES + 1, dtype=np.int64)
+        for i in range(len(self)):
+            counts += np.bincount(self.raw(i)[1].ravel(), minlength=len(counts))
+        return counts
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rgb_np, labels_np = self.raw(index)
+        rgb = torch.from_numpy(rgb_np).permute(2, 0, 1)
+        labels = torch.from_numpy(labels_np)
+        if self.augmentation is not None:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            rgb, labels = augment(rgb, labels, self.augmentation, rng)
+        image = to_input(rgb.permute(1, 2, 0))[0]
+        return image, torch.from_numpy(nyu40.class_to_channel(labels.numpy()))

@@ -1,0 +1,194 @@
+"""Running the network: batched over frames, on the chosen device, probabilities and labels.
+
+Predictions come at the resolution of the images given (a Scene's working size): DeepLabV3
+upsamples its logits to the input size. What ``mapsam segment`` writes per frame:
+``<out>/<frame_id>.png`` (uint8 NYU40 labels) and ``<out>/confidence/<frame_id>.png`` (uint8,
+the top class probability times 255), plus ``segment.json`` (run record, mIoU when GT exists).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from mapsam import labels as nyu40
+from mapsam.data.scannet import Scene
+from mapsam.device import pick_device
+from mapsam.errors import InputError
+from mapsam.evaluation import ConfusionMatrix
+from mapsam.io import read_single_channel, write_image, write_json
+from mapsam.progress import progress
+from mapsam.segmentation.checkpoint import load_checkpoint
+from mapsam.segmentation.model import to_input
+
+CONFIDENCE_DIR = "confidence"
+CONFIDENCE_SCALE = 255
+"""Confidence PNGs hold round(255 * max probability) as uint8."""
+
+
+@dataclass
+class Prediction:
+    """Network output for N frames: ``probs`` (N,40,H,W) float32 on the model's device
+    (channel c = NYU40 id c + 1) and ``labels`` (N,H,W) uint8 NYU40 ids."""
+
+    probs: torch.Tensor
+    labels: np.ndarray
+
+    @property
+    def confidence(self) -> np.ndarray:
+        """Probability of the predicted class, (N,H,W) float32."""
+        return self.probs.amax(1).cpu().numpy()
+
+    def probs_hwc(self, i: int) -> np.ndarray:
+        """Frame ``i``'s probabilities as HxWx40 float32 numpy (the layout mapping reads)."""
+        return self.probs[i].permute(1, 2, 0).cpu().numpy()
+
+
+class Segmenter:
+    """A model in eval mode on a device, run in batches; fp16 autocast optional on CUDA.
+
+    The default batch of 4 is the fastest per frame on a 2-core CPU at 320x240 (batches of 8
+    run slower per frame there); a GPU takes more.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        device: torch.device | str = "auto",
+        fp16: bool = False,
+        batch_size: int = 4,
+    ) -> None:
+        self.device = pick_device(device) if isinstance(device, str) else device
+        if fp16 and self.device.type != "cuda":
+            raise InputError(f"fp16 inference needs a CUDA device, not {self.device}")
+        if batch_size < 1:
+            raise InputError(f"batch size must be >= 1, got {batch_size}")
+        self.model = model.to(self.device).eval()
+        self.fp16 = fp16
+        self.batch_size = batch_size
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        device: torch.device | str = "auto",
+        fp16: bool = False,
+        batch_size: int = 4,
+        backbone: str | None = None,
+        trusted: bool = False,
+    ) -> Segmenter:
+        ckpt = load_checkpoint(path, backbone=backbone, trusted=trusted)
+        return cls(ckpt.model, device, fp16, batch_size)
+
+    @torch.inference_mode()
+    def predict(self, rgb: np.ndarray | Sequence[np.ndarray]) -> Prediction:
+        """Probabilities and labels of RGB uint8 images (N,H,W,3 or one H,W,3), batched."""
+        images = np.asarray(rgb)
+        if images.ndim == 3:
+            images = images[None]
+        probs = []
+        for start in range(0, len(images), self.batch_size):
+            x = to_input(images[start : start + self.batch_size], self.device)
+            with torch.autocast("cuda", torch.float16, enabled=self.fp16):
+                logits = self.model(x)["out"]
+            probs.append(logits.float().softmax(1))
+        p = torch.cat(probs)
+        return Prediction(p, nyu40.channel_to_class(p.argmax(1).cpu().numpy()))
+
+    def predict_scene(
+        self, scene: Scene, frame_ids: Sequence[int] | None = None, desc: str = "segment"
+    ) -> Iterator[tuple[list[int], Prediction]]:
+        """Predictions for a scene's frames (default all), one batch at a time, with a bar."""
+        ids = list(scene.frame_ids if frame_ids is None else frame_ids)
+        batches = [ids[i : i + self.batch_size] for i in range(0, len(ids), self.batch_size)]
+        for batch in progress(batches, desc, total=len(batches), unit="batch"):
+            yield batch, self.predict(np.stack([scene.read_rgb(i) for i in batch]))
+
+
+def evaluate(segmenter: Segmenter, samples: Sequence) -> ConfusionMatrix:
+    """Confusion matrix of the network over ``samples`` (LabelledFrame) against their labels."""
+    from mapsam.segmentation.dataset import read_labels
+
+    cm = ConfusionMatrix()
+    for start in range(0, len(samples), segmenter.batch_size):
+        batch = samples[start : start + segmenter.batch_size]
+        pred = segmenter.predict(np.stack([s.scene.read_rgb(s.frame_id) for s in batch]))
+        for labels, s in zip(pred.labels, batch, strict=True):
+            cm.update(labels, read_labels(s))
+    return cm
+
+
+def write_prediction(
+    out_dir: Path, frame_id: int, labels: np.ndarray, confidence: np.ndarray
+) -> None:
+    """Write one frame's label PNG and confidence PNG (the layout in the module docstring)."""
+    write_image(out_dir / f"{frame_id}.png", labels)
+    conf = np.round(np.clip(confidence, 0, 1) * CONFIDENCE_SCALE).astype(np.uint8)
+    write_image(out_dir / CONFIDENCE_DIR / f"{frame_id}.png", conf)
+
+
+def read_confidence(path: str | Path) -> np.ndarray:
+    """A confidence PNG back as float32 probabilities in [0, 1]."""
+    raw = read_single_channel(path, (np.uint8,), "confidence map")
+    return raw.astype(np.float32) / CONFIDENCE_SCALE
+
+
+def _gt_reader(scene: Scene, frame_id: int | None) -> tuple[bool, str | None]:
+    """Whether GT can be scored; raw ScanNet GT without its id mapping is not an error here."""
+    if frame_id is None or not scene.has_gt:
+        return False, None
+    try:
+        scene.read_gt(frame_id)
+    except InputError as e:
+        return False, str(e)
+    return True, None
+
+
+def segment_scene(
+    segmenter: Segmenter,
+    scene: Scene,
+    out_dir: str | Path,
+    frame_ids: Sequence[int] | None = None,
+    record: dict | None = None,
+) -> dict:
+    """Segment frames of ``scene`` into ``out_dir``; returns (and writes) the run summary.
+
+    Frames with GT are scored, so the summary holds the network's mIoU over them (all frames
+    given, not only the protocol's first 80%).
+    """
+    out_dir = Path(out_dir)
+    ids = list(scene.frame_ids if frame_ids is None else frame_ids)
+    score, why_not = _gt_reader(scene, ids[0] if ids else None)
+    cm = ConfusionMatrix()
+    scored = 0
+    start = time.perf_counter()
+    for batch, pred in segmenter.predict_scene(scene, ids):
+        confidence = pred.confidence
+        for k, i in enumerate(batch):
+            write_prediction(out_dir, i, pred.labels[k], confidence[k])
+            gt = scene.read_gt(i) if score else None
+            if gt is not None:
+                cm.update(pred.labels[k], gt)
+                scored += 1
+    seconds = time.perf_counter() - start
+    summary = {
+        **(record or {}),
+        "scene": str(scene.root),
+        "frames": len(ids),
+        "seconds": seconds,
+        "frames_per_second": len(ids) / seconds if seconds > 0 else None,
+        "device": str(segmenter.device),
+        "fp16": segmenter.fp16,
+        "scored_frames": scored,
+        "evaluation": cm.to_dict() if cm.pixels else None,
+    }
+    if why_not:
+        summary["not_scored"] = why_not
+    write_json(out_dir / "segment.json", summary)
+    return summary

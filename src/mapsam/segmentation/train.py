@@ -1,0 +1,299 @@
+"""Training DeepLabV3: one loop (:func:`fit`) for source training and for later adaptation.
+
+:func:`fit` trains a model on any :class:`SegmentationDataset` (GT, pseudo or refined labels)
+in the order a ``plan`` gives (default: a seeded shuffle per epoch; adaptation passes one that
+mixes replay frames in), with a poly learning-rate schedule, plain or class-balanced cross
+entropy ignoring unknown pixels, and validation mIoU after every epoch. After each epoch the
+checkpoint holds weights, optimizer, schedule and RNG state, so a killed run resumes at the last
+finished epoch and ends with the same weights as an uninterrupted one. The resolved config and
+the history are written beside it as JSON. :func:`train_source` is ``mapsam train-source``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import DataLoader
+
+from mapsam import labels as nyu40
+from mapsam.config import to_dict
+from mapsam.data.scannet import Scene
+from mapsam.data.selection import select_frames
+from mapsam.device import pick_device, seed_everything
+from mapsam.errors import InputError
+from mapsam.io import write_json
+from mapsam.progress import progress
+from mapsam.segmentation.checkpoint import load_weights, read_file, save_checkpoint
+from mapsam.segmentation.config import RUNTIME_FIELDS, SourceConfig, TrainConfig
+from mapsam.segmentation.dataset import (
+    IGNORE_INDEX,
+    LabelledFrame,
+    SegmentationDataset,
+    scene_frames,
+)
+from mapsam.segmentation.inference import Segmenter, evaluate
+from mapsam.segmentation.model import build_model
+
+Plan = Callable[[int], Sequence[int]]
+"""epoch -> the dataset indices to visit in that epoch, in order."""
+
+
+@dataclass
+class TrainResult:
+    model: nn.Module
+    history: list[dict[str, Any]] = field(default_factory=list)
+    validation: dict[str, Any] | None = None
+    """The last epoch's validation confusion summary (ConfusionMatrix.to_dict)."""
+    resumed_from: int = 0
+    """Epochs already done when this call started; ``cfg.epochs`` when the checkpoint was
+    complete and nothing was trained."""
+
+
+def class_weights(class_pixels: np.ndarray) -> torch.Tensor:
+    """ENet's class balancing, 1 / ln(1.02 + share): bounded (<= 50), unlike median frequency,
+    so a class seen in a handful of pixels cannot dominate the loss. Absent classes get 0."""
+    counts = np.asarray(class_pixels[1:], dtype=np.float64)
+    share = counts / max(counts.sum(), 1)
+    weights = np.where(counts > 0, 1 / np.log(1.02 + share), 0.0)
+    return torch.tensor(weights, dtype=torch.float32)
+
+
+def shuffled_plan(n: int, seed: int) -> Plan:
+    """A fresh permutation of the n samples each epoch, from (seed, epoch) only."""
+    return lambda epoch: np.random.default_rng([seed, epoch, 1]).permutation(n).tolist()
+
+
+def _comparable(config: dict[str, Any]) -> dict[str, Any]:
+    return {
+        k: _comparable(v) if isinstance(v, dict) else v
+        for k, v in config.items()
+        if k not in RUNTIME_FIELDS
+    }
+
+
+def _batches(indices: Sequence[int], batch_size: int) -> list[list[int]]:
+    """Full batches only: a last batch of one image would break batch norm in train mode."""
+    idx = list(indices)
+    return [idx[i : i + batch_size] for i in range(0, len(idx) - batch_size + 1, batch_size)]
+
+
+def _optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(params, cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
+    return torch.optim.Adam(params, cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def summary_path(checkpoint: Path) -> Path:
+    """The JSON run record beside a checkpoint: ``model.pt`` -> ``model.json``."""
+    return checkpoint.with_suffix(".json")
+
+
+def fit(
+    model: nn.Module,
+    train_set: SegmentationDataset,
+    cfg: TrainConfig,
+    backbone: str,
+    checkpoint: str | Path | None = None,
+    val_samples: Sequence[LabelledFrame] = (),
+    plan: Plan | None = None,
+    run_config: dict[str, Any] | None = None,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+    save_half: bool = False,
+) -> TrainResult:
+    """Train ``model`` in place for ``cfg.epochs``, checkpointing after every epoch.
+
+    With ``checkpoint`` already holding an unfinished run of the same config, training resumes
+    after its last epoch; a finished one is loaded and returned without training (a cache).
+    A different config there is an error rather than a silent overwrite. ``run_config`` is the
+    resolved config to record (default: ``cfg``); ``save_half`` stores the final weights as
+    float16 (the resume state stays float32, so resuming stays exact).
+    """
+    if cfg.batch_size < 2:
+        raise InputError(f"batch size {cfg.batch_size}: needs >= 2 (batch norm in the ASPP head)")
+    if cfg.epochs < 1:
+        raise InputError(f"epochs must be >= 1, got {cfg.epochs}")
+    device = pick_device(cfg.device)
+    record = run_config if run_config is not None else {"train": to_dict(cfg)}
+    ckpt_path = Path(checkpoint) if checkpoint is not None else None
+    plan = plan or shuffled_plan(len(train_set), cfg.seed)
+    steps_per_epoch = len(_batches(plan(0), cfg.batch_size))
+    if steps_per_epoch == 0:
+        raise InputError(
+            f"{len(plan(0))} training frames per epoch: fewer than one batch of {cfg.batch_size}"
+        )
+    total_steps = cfg.epochs * steps_per_epoch
+
+    seed_everything(cfg.seed)
+    model.to(device)
+    optimizer = _optimizer(model, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: max(0.0, 1 - step / total_steps) ** cfg.poly_power
+    )
+    history: list[dict[str, Any]] = []
+    start_epoch = 0
+    if ckpt_path is not None and ckpt_path.exists():
+        saved = read_file(ckpt_path)
+        if _comparable(saved.get("config", {})) != _comparable(record):
+            raise InputError(
+                f"{ckpt_path}: exists with a different config; give another output path "
+                "or delete it to start over"
+            )
+        load_weights(model, saved["state_dict"], ckpt_path)
+        state = saved.get("train_state")
+        if state is None:
+            return TrainResult(model, *_finished(saved), resumed_from=cfg.epochs)
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        history, start_epoch = list(state["history"]), int(state["epoch"])
+
+    weights = None
+    if cfg.loss == "balanced":
+        weights = class_weights(train_set.class_pixels()).to(device)
+    validation = None
+    for epoch in range(start_epoch, cfg.epochs):
+        start = time.perf_counter()
+        train_set.set_epoch(epoch)
+        loader = DataLoader(
+            train_set, batch_sampler=_batches(plan(epoch), cfg.batch_size), num_workers=cfg.workers
+        )
+        model.train()
+        losses = []
+        desc = f"train epoch {epoch + 1}/{cfg.epochs}"
+        for images, targets in progress(loader, desc, total=len(loader), unit="step"):
+            images, targets = images.to(device), targets.to(device)
+            if not (targets != IGNORE_INDEX).any():
+                scheduler.step()
+                continue
+            logits = model(images)["out"]
+            loss = F.cross_entropy(logits, targets, weight=weights, ignore_index=IGNORE_INDEX)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            losses.append(loss.item())
+        entry: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "loss": float(np.mean(losses)) if losses else None,
+            "lr": scheduler.get_last_lr()[0],
+            "steps": len(loader),
+            "train_seconds": time.perf_counter() - start,
+        }
+        if val_samples:
+            cm = evaluate(Segmenter(model, device, batch_size=cfg.batch_size), val_samples)
+            validation = cm.to_dict()
+            entry["val_miou"] = validation["miou"]
+        entry["seconds"] = time.perf_counter() - start
+        history.append(entry)
+        if ckpt_path is not None:
+            train_state = {
+                "epoch": epoch + 1,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "history": history,
+            }
+            metrics = {"history": history, "validation": validation}
+            done = epoch + 1 == cfg.epochs
+            save_checkpoint(
+                ckpt_path,
+                model,
+                backbone,
+                record,
+                metrics,
+                train_state=None if done else train_state,
+                half=save_half and done,
+            )
+            _write_summary(ckpt_path, backbone, record, history, validation, done)
+        if on_epoch is not None:
+            on_epoch(entry)
+    return TrainResult(model, history, validation, resumed_from=start_epoch)
+
+
+def _finished(saved: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
+    metrics = saved.get("metrics", {})
+    return list(metrics.get("history", [])), metrics.get("validation")
+
+
+def _write_summary(
+    ckpt: Path,
+    backbone: str,
+    record: dict[str, Any],
+    history: list[dict[str, Any]],
+    validation: dict[str, Any] | None,
+    complete: bool,
+) -> None:
+    write_json(
+        summary_path(ckpt),
+        {
+            "checkpoint": ckpt.name,
+            "backbone": backbone,
+            "complete": complete,
+            "config": record,
+            "history": history,
+            "train_seconds": sum(h["seconds"] for h in history),
+            "validation": validation,
+        },
+    )
+
+
+def source_samples(
+    scenes: Sequence[Scene], every: int, val_scenes: Sequence[Scene] = ()
+) -> tuple[list[LabelledFrame], list[LabelledFrame]]:
+    """Training and validation frames: with ``val_scenes``, all valid frames of each side;
+    without, each scene's first 80% of valid frames train and the last 20% validate."""
+    train, val = [], []
+    for scene in scenes:
+        sel = select_frames(scene, every=every)
+        train += scene_frames(scene, sel.valid if val_scenes else sel.evaluation)
+        if not val_scenes:
+            val += scene_frames(scene, sel.validation)
+    for scene in val_scenes:
+        val += scene_frames(scene, select_frames(scene, every=every).valid)
+    return train, val
+
+
+def train_source(
+    scenes: Sequence[str | Path],
+    out: str | Path,
+    cfg: SourceConfig,
+    val_scenes: Sequence[str | Path] = (),
+    label_map: str | Path | None = None,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Train the source model on GT of ``scenes``; validate on ``val_scenes`` (or held-out
+    frames); resumable at ``out``."""
+    train_scenes = [Scene(p, size=cfg.size, label_map=label_map) for p in scenes]
+    val = [Scene(p, size=cfg.size, label_map=label_map) for p in val_scenes]
+    train_samples, val_samples = source_samples(train_scenes, cfg.every, val)
+    record = {
+        "source": to_dict(cfg),
+        "scenes": [str(s.root.resolve()) for s in train_scenes],
+        "val_scenes": [str(s.root.resolve()) for s in val],
+        "train_frames": len(train_samples),
+        "val_frames": len(val_samples),
+        "classes": nyu40.NUM_CLASSES,
+    }
+    seed_everything(cfg.train.seed)
+    model = build_model(cfg.backbone, pretrained=cfg.pretrained)
+    dataset = SegmentationDataset(train_samples, cfg.augment, seed=cfg.train.seed)
+    return fit(
+        model,
+        dataset,
+        cfg.train,
+        cfg.backbone,
+        checkpoint=out,
+        val_samples=val_samples,
+        run_config=record,
+        on_epoch=on_epoch,
+        save_half=cfg.half,
+    )
