@@ -1,0 +1,39 @@
+"""``mapsam generate OUT_DIR``: synthetic RGB-D scenes with NYU40 GT in the ScanNet layout."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.config import add_arguments
+    from mapsam.data.synthetic.settings import GenerateConfig
+
+    p = sub.add_parser(
+        "generate",
+        help="generate synthetic indoor RGB-D scenes (source / target domains) with exact GT",
+        description="Write synthetic rooms in the ScanNet layout: colour, depth (mm), poses, "
+        "intrinsics, NYU40 labels and each scene's recipe.json.",
+    )
+    p.add_argument("out_dir", help="folder that receives one sub-folder per scene")
+    add_arguments(p, GenerateConfig)
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes rendering each scene (same bytes)"
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mapsam.config import from_args, to_dict
+    from mapsam.data.synthetic.generate import generate_scenes
+    from mapsam.data.synthetic.settings import GenerateConfig
+    from mapsam.io import write_json
+
+    cfg = from_args(GenerateConfig, args)
+    paths = generate_scenes(cfg, args.out_dir, workers=args.workers)
+    write_json(Path(args.out_dir) / "generate.json", to_dict(cfg))
+    for p in paths:
+        print(p)
+    return 0
