@@ -3,7 +3,8 @@
 A stage declares its settings once, as a dataclass whose fields carry help text
 (:func:`option`); :func:`add_arguments` turns it into command-line flags, :func:`from_args`
 back into the dataclass, and :func:`to_dict` into the JSON saved beside every output.
-Nested dataclass fields are flattened into the same flag namespace (names must not collide).
+Nested dataclass fields are flattened into one flag namespace: fields of the same name in
+different configs (e.g. ``device``) share one flag and so one value.
 """
 
 from __future__ import annotations
@@ -57,9 +58,11 @@ def _walk(cls: type) -> typing.Iterator[tuple[dataclasses.Field, Any]]:
 def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
     """Add a ``--flag`` for every (nested) field of ``cls`` except those in ``skip``."""
     group = parser.add_argument_group(cls.__name__)
+    seen = set(skip)
     for f, tp in _walk(cls):
-        if f.name in skip:
+        if f.name in seen:
             continue
+        seen.add(f.name)
         flag = "--" + f.name.replace("_", "-")
         inner, _ = _unwrap_optional(tp)
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()

@@ -1,0 +1,58 @@
+"""``mapsam run SCENES... --checkpoint CKPT --out RUN``: the whole pipeline, cached per stage."""
+
+from __future__ import annotations
+
+import argparse
+
+from mapsam.config import add_arguments
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.pipeline.config import RunConfig
+
+    p = sub.add_parser(
+        "run", help="segment -> integrate -> render -> refine -> evaluate, for each scene"
+    )
+    p.add_argument("scenes", nargs="+", help="scene folders (ScanNet layout)")
+    p.add_argument("--out", required=True, help="run folder (re-runs reuse and resume it)")
+    add_arguments(p, RunConfig)
+    p.add_argument(
+        "--voxel",
+        dest="voxel_size",
+        type=float,
+        default=argparse.SUPPRESS,
+        help="short for --voxel-size",
+    )
+    p.set_defaults(run=run)
+
+
+def print_summary(result: dict) -> None:
+    s = result["summary"]
+    print(f"{'scene':<24} {'DeepLab':>8} {'pseudo':>8} {'refined':>8} {'delta':>7}")
+    for name, m in result["scenes"].items():
+        ev = m["evaluation"]
+        if ev is None:
+            print(f"{name:<24} {'(no GT)':>8}")
+            continue
+        d, p, r = (ev[k]["miou"] for k in ("deeplab", "pseudo", "refined"))
+        print(f"{name:<24} {d:8.2f} {p:8.2f} {r:8.2f} {r - p:+7.2f}")
+    if s.get("evaluated_scenes"):
+        delta = s["refined_minus_pseudo"]
+        print(
+            f"{'mean':<24} {s['deeplab_miou']:8.2f} {s['pseudo_miou']:8.2f} "
+            f"{s['refined_miou']:8.2f} {delta['mean']:+7.2f} (std {delta['std']:.2f})"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mapsam.config import from_args
+    from mapsam.pipeline.config import RunConfig
+    from mapsam.pipeline.run import run_pipeline
+
+    cfg = from_args(RunConfig, args)
+    result = run_pipeline([Path(s) for s in args.scenes], Path(args.out), cfg)
+    print_summary(result)
+    print(f"run folder: {args.out} (metrics.json, config.json)")
+    return 0

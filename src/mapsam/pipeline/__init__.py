@@ -1,0 +1,1 @@
+"""The whole loop on recorded scenes: segment -> integrate -> render -> refine -> evaluate."""

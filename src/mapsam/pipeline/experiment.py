@@ -1,0 +1,154 @@
+"""``run_experiment``: the thesis' matrix and ablations over scenes, sharing all the work it can.
+
+Matrix (thesis 4.5): voxel {3, 5 cm} x SAM input {working size, full colour size} x prompting
+{calc, grid}, with the default preset. Ablations (thesis 4.3, Table 4.2) vary one option of
+the calculated strategy at one voxel size and SAM size, plus the rejection switches that go
+beyond the thesis. Every cell is a :func:`run_scene` call: DeepLab labels, maps and
+pseudo-labels are cached stage folders shared by every cell that needs them, and one
+in-memory embedding cache per scene lets every cell reuse SAM's image embeddings.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mapsam.camera import Size, format_size, parse_size
+from mapsam.config import option, to_dict
+from mapsam.data.scannet import Scene
+from mapsam.device import seed_everything
+from mapsam.io import write_json
+from mapsam.pipeline.config import RunConfig
+from mapsam.pipeline.run import Models, run_scene, scene_names
+from mapsam.progress import progress
+
+EXPERIMENT_FILE = "experiment.json"
+BASELINE = "erd+nWm+Ns"
+ABLATIONS: dict[str, dict[str, Any]] = {
+    "Max": {"preset": "max"},
+    "Erd": {"preset": "erd"},
+    "Erd nW": {"preset": "erd+nW"},
+    "Erd Ib": {"preset": "erd+Ib"},
+    "Erd Ns": {"preset": "erd+Ns"},
+    "Erd nWm": {"preset": "erd+nWm"},
+    "Erd Nm": {"preset": "erd+Nm"},
+    "Erd Obb": {"preset": "erd+Obb"},
+    "Erd Op": {"preset": "erd+Op"},
+    "Erd nWm Ns": {"preset": BASELINE},
+    "+ reject IoU < 0.8": {"preset": BASELINE, "min_predicted_iou": 0.8},
+    "+ reject coverage < 0.5": {"preset": BASELINE, "min_component_coverage": 0.5},
+    "+ reject share < 0.6": {"preset": BASELINE, "min_majority_share": 0.6},
+    "+ map confidence < 0.9": {"preset": BASELINE, "confidence_threshold": 0.9},
+}
+"""Ablation name (as the thesis' tables write it) -> RefineConfig fields."""
+
+
+@dataclass
+class ExperimentConfig:
+    voxels: list[float] = option([0.03, 0.05], "voxel sizes of the matrix (metres)")
+    sam_sizes: list[str] = option(
+        ["working", "full"], "SAM input sizes: 'working', 'full' (native colour) or WxH"
+    )
+    strategies: list[str] = option(["calc", "grid"], "prompting strategies of the matrix")
+    ablations: bool = option(True, "also run the ablations of the calculated strategy")
+    ablation_voxel: float = option(0.05, "voxel size of the ablations")
+    ablation_sam_size: str = option("working", "SAM input size of the ablations")
+
+
+@dataclass(frozen=True)
+class Cell:
+    name: str
+    group: str  # "matrix" or "ablation"
+    voxel: float
+    sam_size: str
+    strategy: str
+    refine: tuple[tuple[str, Any], ...] = ()
+
+
+def cells(exp: ExperimentConfig) -> list[Cell]:
+    out = [
+        Cell(f"{v * 100:g} cm {size} {strategy}", "matrix", v, size, strategy)
+        for v in exp.voxels
+        for size in exp.sam_sizes
+        for strategy in exp.strategies
+    ]
+    if exp.ablations:
+        out += [
+            Cell(
+                name,
+                "ablation",
+                exp.ablation_voxel,
+                exp.ablation_sam_size,
+                "calc",
+                tuple(fields.items()),
+            )
+            for name, fields in ABLATIONS.items()
+        ]
+    return out
+
+
+def resolve_size(spec: str, scene: Scene) -> Size:
+    if spec == "working":
+        return scene.working_size
+    if spec == "full":
+        return scene.color_size
+    return parse_size(spec)
+
+
+def cell_config(base: RunConfig, cell: Cell, scene: Scene) -> RunConfig:
+    cfg = copy.deepcopy(base)
+    cfg.map.voxel_size = cell.voxel
+    cfg.refine.strategy = cell.strategy
+    cfg.refine.preset = BASELINE
+    for key, value in cell.refine:
+        setattr(cfg.refine, key, value)
+    size = resolve_size(cell.sam_size, scene)
+    cfg.refine.sam_size = None if size == scene.working_size else size
+    return cfg
+
+
+def run_experiment(
+    scene_dirs: list[Path], run_root: Path, base: RunConfig, exp: ExperimentConfig
+) -> dict[str, Any]:
+    """Every cell on every scene; writes ``RUN/experiment.json`` (and updates it per scene)."""
+    from mapsam.refinement import EmbeddingCache
+
+    scene_names([Path(d) for d in scene_dirs])
+    scenes = [Scene(d, size=base.frames.size, label_map=base.frames.label_map) for d in scene_dirs]
+    seed_everything(base.seed)
+    models = Models.load(base)
+    run_root = Path(run_root)
+    plan = cells(exp)
+    result: dict[str, Any] = {
+        "scene_dirs": {s.name: str(s.root) for s in scenes},
+        "config": to_dict(base),
+        "experiment": to_dict(exp),
+        "cells": [
+            {
+                "name": c.name,
+                "group": c.group,
+                "voxel": c.voxel,
+                "sam_size": c.sam_size,
+                "strategy": c.strategy,
+                "refine": dict(c.refine),
+            }
+            for c in plan
+        ],
+        "scenes": {},
+        "seconds": {},
+    }
+    for scene in scenes:
+        start = time.perf_counter()
+        cache = EmbeddingCache(max_items=2 * len(scene) + 2)
+        per_cell = {}
+        for cell in progress(plan, f"{scene.name}: cells", unit="cell"):
+            m = run_scene(scene.root, run_root, cell_config(base, cell, scene), models, cache)
+            m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
+            per_cell[cell.name] = m
+        result["scenes"][scene.name] = per_cell
+        result["seconds"][scene.name] = time.perf_counter() - start
+        write_json(run_root / EXPERIMENT_FILE, result)
+    return result

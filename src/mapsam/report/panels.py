@@ -1,0 +1,79 @@
+"""Qualitative panels (thesis Figures 4.2-4.5): RGB | GT | pseudo | refined per configuration.
+
+Frames are picked automatically from each frame's own mIoU: where refinement helped most and,
+as failure cases, where it hurt most.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mapsam import labels as nyu40
+from mapsam.data.scannet import Scene
+from mapsam.io import read_single_channel
+from mapsam.report.results import CellResult, Results
+
+PANEL_HEIGHT = 180
+
+
+def frame_gains(cell: CellResult, scene: str) -> list[tuple[float, int]]:
+    """(refined - pseudo mIoU, frame id) of each evaluated frame, best first."""
+    ev = cell.per_scene.get(scene, {}).get("evaluation") or {}
+    per = ev.get("per_frame", {})
+    return sorted(((v["refined"] - v["pseudo"], int(i)) for i, v in per.items()), reverse=True)
+
+
+def pick_frames(res: Results, cell: CellResult, count: int = 3) -> dict[str, list]:
+    """The frames (scene, id, gain) where ``cell`` gained most and lost most."""
+    every = [(g, s, i) for s in res.scenes for g, i in frame_gains(cell, s)]
+    every.sort(reverse=True)
+    best = [(s, i, g) for g, s, i in every[:count] if g > 0]
+    worst = [(s, i, g) for g, s, i in every[::-1][:count] if g < 0]
+    return {"best": best, "worst": worst}
+
+
+def _tile(image: np.ndarray, title: str) -> np.ndarray:
+    h, w = image.shape[:2]
+    out = cv2.resize(
+        image, (round(w * PANEL_HEIGHT / h), PANEL_HEIGHT), interpolation=cv2.INTER_NEAREST
+    )
+    out = np.ascontiguousarray(out)
+    cv2.rectangle(out, (0, 0), (len(title) * 7 + 6, 15), (0, 0, 0), -1)
+    cv2.putText(out, title, (3, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1)
+    return out
+
+
+def _labels(run_root: Path, rel: str, frame_id: int) -> np.ndarray:
+    path = run_root / rel / f"{frame_id}.png"
+    return read_single_channel(path, (np.uint8,), "label image")
+
+
+def panel(res: Results, scene: str, frame_id: int, cells: list[CellResult]) -> np.ndarray:
+    """One row: RGB | GT | pseudo | each cell's refined labels, with per-frame mIoU."""
+    first = cells[0].per_scene[scene]
+    size = tuple(res.config["frames"]["size"])
+    sc = Scene(res.scene_dirs[scene], size=size)
+    gt = sc.read_gt(frame_id)
+    per = first["evaluation"]["per_frame"][str(frame_id)]
+    tiles = [
+        _tile(sc.read_rgb(frame_id), f"{scene} #{frame_id}"),
+        _tile(nyu40.colorize(gt), "GT"),
+        _tile(
+            nyu40.colorize(_labels(res.root, first["dirs"]["pseudo"], frame_id)),
+            f"pseudo {per['pseudo']:.1f}",
+        ),
+    ]
+    for c in cells:
+        m = c.per_scene[scene]
+        score = m["evaluation"]["per_frame"][str(frame_id)]["refined"]
+        refined = _labels(res.root, m["dirs"]["refined"], frame_id)
+        tiles.append(_tile(nyu40.colorize(refined), f"{c.strategy} {score:.1f}"))
+    return np.concatenate(tiles, axis=1)
+
+
+def panel_png(rows: list[np.ndarray]) -> bytes:
+    _, buf = cv2.imencode(".png", cv2.cvtColor(np.concatenate(rows, 0), cv2.COLOR_RGB2BGR))
+    return buf.tobytes()
