@@ -17,6 +17,16 @@ from mapsam.errors import InputError
 COMMANDS = (
     "mapsam.cli.info",
     "mapsam.cli.bench",
+    "mapsam.cli.generate",
+    "mapsam.cli.segment",
+    "mapsam.cli.train_source",
+    "mapsam.cli.map",
+    "mapsam.cli.render",
+    "mapsam.cli.refine",
+    "mapsam.cli.import_bag",
+    "mapsam.cli.run",
+    "mapsam.cli.experiment",
+    "mapsam.cli.report",
 )
 """Command modules, in the order ``mapsam --help`` lists them."""
 

@@ -11,7 +11,12 @@ import importlib
 
 from mapsam.cli.common import print_json
 
-BENCHES: dict[str, str] = {}
+BENCHES: dict[str, str] = {
+    "generate": "mapsam.data.synthetic.bench",
+    "segment": "mapsam.segmentation.bench",
+    "refine": "mapsam.refinement.bench",
+    "mapping": "mapsam.mapping.bench",
+}
 """Stage name -> module holding its benchmark."""
 
 

@@ -1,0 +1,125 @@
+"""``mapsam map SCENE --labels gt|none|DIR --voxel 0.05 --out MAP``: build a semantic map.
+
+Writes MAP (the map, .npz), MAP's .ply (labelled mesh, unless --no-mesh) and MAP's .json (the
+run record: settings, counts, timing, memory). Labels come from the scene's GT (checks), from a
+folder of ``<frame_id>.png`` NYU40 label images with optional ``confidence/<frame_id>.png``
+(as ``mapsam segment`` writes them), or not at all (geometry only).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from mapsam.cli.common import add_scene_arguments, print_json
+
+CONFIDENCE_DIR = "confidence"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.config import add_arguments
+    from mapsam.mapping.config import MapConfig
+
+    p = sub.add_parser("map", help="fuse a scene's depth and labels into a semantic TSDF map")
+    p.add_argument("scene", help="scene folder (ScanNet layout)")
+    p.add_argument(
+        "--labels", default="gt", help="'gt', 'none', or a folder of <frame_id>.png label images"
+    )
+    p.add_argument("--voxel", type=float, default=0.05, help="voxel size in metres (default 0.05)")
+    p.add_argument("--out", required=True, help="map file to write (.npz); mesh and record beside")
+    p.add_argument("--every", type=int, default=1, help="integrate every k-th frame (Kimera: 10)")
+    p.add_argument("--no-mesh", action="store_true", help="do not export the mesh")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
+    p.add_argument("--json", action="store_true", help="print the run record as one JSON object")
+    add_scene_arguments(p)
+    add_arguments(p, MapConfig, skip=("voxel_size",))
+    p.set_defaults(run=run)
+
+
+def read_label_folder(folder: Path, frame_id: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """Labels (uint8 NYU40) of one frame and its confidence in [0, 1] when present."""
+    from mapsam import labels as nyu40
+    from mapsam.io import read_single_channel
+
+    path = folder / f"{frame_id}.png"
+    labels = nyu40.check_label_image(
+        read_single_channel(path, (np.uint8, np.uint16), "label image"), str(path)
+    )
+    conf_path = folder / CONFIDENCE_DIR / f"{frame_id}.png"
+    if not conf_path.exists():
+        return labels, None
+    raw = read_single_channel(conf_path, (np.uint8, np.uint16), "confidence image")
+    return labels, raw.astype(np.float32) / np.iinfo(raw.dtype).max
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from mapsam.config import from_args, to_dict
+    from mapsam.data.scannet import Scene
+    from mapsam.data.selection import select_frames
+    from mapsam.device import pick_device
+    from mapsam.errors import InputError
+    from mapsam.io import write_json
+    from mapsam.mapping import MapConfig, SemanticMap
+    from mapsam.progress import progress
+
+    if args.every < 1:
+        raise InputError(f"--every must be >= 1, got {args.every}")
+    cfg = from_args(MapConfig, {**vars(args), "voxel_size": args.voxel}).validate()
+    scene = Scene(args.scene, size=args.size, label_map=args.label_map)
+    source = args.labels
+    folder = None if source in ("gt", "none") else Path(source)
+    if folder is not None and not folder.is_dir():
+        raise InputError(f"--labels {source}: not 'gt', 'none' or a folder of label PNGs")
+    if source == "gt" and not scene.has_gt:
+        raise InputError(f"{scene.root}: no GT labels (label-filt/); use --labels none or DIR")
+    out = Path(args.out)
+    smap = SemanticMap(cfg, pick_device(args.device))
+    sel = select_frames(scene, every=args.every, read_gt=False)
+    start = time.perf_counter()
+    for i in progress(sel.frames, f"{scene.name}: integrate"):
+        labels = confidence = None
+        if source == "gt":
+            labels = scene.read_gt(i)
+        elif folder is not None:
+            labels, confidence = read_label_folder(folder, i)
+        smap.integrate(
+            scene.read_depth(i), scene.K_depth, scene.read_pose(i), labels, confidence=confidence
+        )
+    seconds = time.perf_counter() - start
+    smap.counters["skipped_pose"] += len(sel.skipped_pose)
+    smap.save(out)
+    mesh_path = out.with_suffix(".ply")
+    faces = None
+    if not args.no_mesh:
+        mesh = smap.to_mesh()
+        mesh.write_ply(mesh_path)
+        faces = len(mesh.faces)
+    record = {
+        "scene": str(scene.root),
+        "labels": source,
+        "every": args.every,
+        "map": str(out),
+        "mesh": None if args.no_mesh else str(mesh_path),
+        "mesh_faces": faces,
+        "frames": len(sel.frames),
+        "counters": dict(smap.counters),
+        "seconds": seconds,
+        "frames_per_second": len(sel.frames) / seconds if seconds else None,
+        "device": str(smap.device),
+        "memory": smap.memory_stats(),
+        "config": to_dict(cfg),
+    }
+    write_json(out.with_suffix(".json"), record)
+    if args.json:
+        print_json(record)
+    else:
+        mib = record["memory"]["allocated_bytes"] / 2**20
+        print(
+            f"{record['counters'].get('integrated', 0)} frames integrated "
+            f"({seconds:.1f} s), {record['memory']['blocks']} blocks, {mib:.0f} MiB -> {out}"
+        )
+    return 0

@@ -1,0 +1,90 @@
+"""Settings of the semantic TSDF map (defaults: Voxblox / Kimera-Semantics, DESIGN.md)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from mapsam import labels as nyu40
+from mapsam.config import option
+from mapsam.errors import InputError
+
+
+@dataclass
+class MapConfig:
+    """What a map stores and how a frame updates it; saved inside every map file."""
+
+    voxel_size: float = option(0.05, "voxel edge length in metres (thesis: 0.03 or 0.05)")
+    block_resolution: int = option(8, "voxels per block edge (a power of two)")
+    truncation_voxels: float = option(4.0, "TSDF truncation distance in voxels (Voxblox: 4)")
+    weighting: Literal["inverse_square", "constant"] = option(
+        "inverse_square", "weight of a measurement: 1/z^2 (Voxblox) or 1"
+    )
+    weight_dropoff: bool = option(
+        True, "fade the weight behind the surface, from -1 voxel to -truncation (Voxblox)"
+    )
+    max_weight: float = option(10000.0, "cap of the accumulated TSDF weight (Voxblox)")
+    min_depth: float = option(0.1, "shortest depth (metres) that is integrated or ray cast")
+    max_depth: float = option(5.0, "longest depth (metres) that is integrated or ray cast")
+    semantics: bool = option(True, "store per-voxel class log-probabilities (off: geometry only)")
+    measurement_probability: float = option(
+        0.8, "Kimera's semantic_measurement_probability p (thesis launch files: 0.8)"
+    )
+    min_confidence: float = option(
+        0.0, "input label pixels whose confidence is below this are ignored (Kimera)"
+    )
+    semantic_dtype: Literal["float16", "float32"] = option(
+        "float16", "storage of the class log-probabilities (float16 halves memory)"
+    )
+
+    @property
+    def truncation(self) -> float:
+        """Truncation distance in metres."""
+        return self.truncation_voxels * self.voxel_size
+
+    @property
+    def block_size(self) -> float:
+        """Edge length of a block in metres."""
+        return self.block_resolution * self.voxel_size
+
+    @property
+    def num_classes(self) -> int:
+        return nyu40.NUM_CLASSES if self.semantics else 0
+
+    def validate(self) -> MapConfig:
+        """Raise InputError for settings the map cannot work with; return self."""
+        r = self.block_resolution
+        checks = [
+            (self.voxel_size > 0, f"voxel_size must be positive, got {self.voxel_size}"),
+            (r >= 2 and r & (r - 1) == 0 and r <= 32, f"block_resolution {r}: power of 2, 2..32"),
+            (
+                0 < self.truncation_voxels <= r / 2,
+                f"truncation_voxels must lie in (0, block_resolution / 2 = {r / 2}], "
+                f"got {self.truncation_voxels}",
+            ),
+            (self.max_weight > 0, f"max_weight must be positive, got {self.max_weight}"),
+            (
+                0 < self.min_depth < self.max_depth,
+                f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}",
+            ),
+            (
+                0.5 < self.measurement_probability < 1,
+                f"measurement_probability must lie in (0.5, 1), got {self.measurement_probability}",
+            ),
+            (
+                0 <= self.min_confidence <= 1,
+                f"min_confidence must lie in [0, 1], got {self.min_confidence}",
+            ),
+            (
+                self.weighting in ("inverse_square", "constant"),
+                f"weighting must be 'inverse_square' or 'constant', got {self.weighting!r}",
+            ),
+            (
+                self.semantic_dtype in ("float16", "float32"),
+                f"semantic_dtype must be 'float16' or 'float32', got {self.semantic_dtype!r}",
+            ),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise InputError(f"map config: {message}")
+        return self

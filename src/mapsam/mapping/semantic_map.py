@@ -1,0 +1,195 @@
+"""The public face of the mapping stage: a semantic TSDF map you integrate into and render."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from mapsam.camera import Size, check_intrinsics, check_pose, is_finite_pose
+from mapsam.errors import InputError
+from mapsam.mapping.blocks import BlockGrid, Field
+from mapsam.mapping.chunks import one_thread
+from mapsam.mapping.config import MapConfig
+from mapsam.mapping.frame_input import TOUCH_ROWS, ArrayLike, prepare_frame
+from mapsam.mapping.integrate import integrate_frame, touched_slots
+from mapsam.mapping.raycast import RenderCache, RenderResult, camera_rays, raycast
+from mapsam.mapping.semantics import MeasurementModel
+
+if TYPE_CHECKING:
+    from mapsam.mapping.mesh import Mesh
+
+
+class SemanticMap:
+    """Block-sparse TSDF with per-voxel class log-probabilities (Kimera-Semantics on Voxblox).
+
+    ``integrate`` fuses a depth frame (with hard labels or soft probabilities), ``render`` ray
+    casts depth, labels and confidence for any camera, ``save`` / ``load`` keep it exactly,
+    ``to_mesh`` exports the labelled surface. Works on any torch device.
+    """
+
+    def __init__(self, config: MapConfig | None = None, device: str | torch.device = "cpu") -> None:
+        self.config = (config or MapConfig()).validate()
+        self.device = torch.device(device)
+        cfg = self.config
+        fields = {"tsdf": Field((), torch.float32), "weight": Field((), torch.float32)}
+        self.model: MeasurementModel | None = None
+        if cfg.semantics:
+            self.model = MeasurementModel(cfg.measurement_probability, cfg.num_classes)
+            dtype = getattr(torch, cfg.semantic_dtype)
+            fields["scores"] = Field((cfg.num_classes,), dtype)
+            fields["offset"] = Field((), torch.float32)
+        self.grid = BlockGrid(cfg.block_resolution, fields, self.device)
+        self.counters: Counter[str] = Counter()
+        """frames integrated / skipped (non-finite pose, no usable depth)."""
+        self._rays: dict[tuple, torch.Tensor] = {}
+        self._render_cache: RenderCache | None = None
+
+    # -- integration --------------------------------------------------------------------
+    @one_thread
+    def integrate(
+        self,
+        depth: ArrayLike,
+        K: np.ndarray,
+        pose: np.ndarray,
+        labels: ArrayLike | None = None,
+        probs: ArrayLike | None = None,
+        confidence: ArrayLike | None = None,
+    ) -> bool:
+        """Fuse one frame; returns False (and counts why) when the frame had to be skipped.
+
+        ``depth`` HxW metres (0 = none), ``K`` its 3x3 intrinsics, ``pose`` camera-to-world.
+        Semantics come from ``labels`` (HxW NYU40 ids, 0 = unknown, optionally with a
+        per-pixel ``confidence`` in [0, 1]) or ``probs`` (HxWx40, channel c = id c + 1, whose
+        max is the confidence); pixels below ``config.min_confidence`` are ignored.
+        """
+        if not is_finite_pose(pose):
+            self.counters["skipped_pose"] += 1
+            return False
+        pose = check_pose(pose)
+        K = check_intrinsics(K)
+        h, w = np.shape(depth)[:2] if np.ndim(depth) >= 2 else (0, 0)
+        stride = max(1, h // TOUCH_ROWS)
+        rays = self._touch_rays(K, (w, h), stride) if h and w else None
+        frame = prepare_frame(
+            self.config, self.model, depth, pose, rays, stride, labels, probs, confidence,
+            self.device,
+        )  # fmt: skip
+        if frame is None:
+            self.counters["skipped_empty"] += 1
+            return False
+        integrate_frame(self.grid, self.config, self.model, frame, K, pose)
+        self.counters["integrated"] += 1
+        return True
+
+    @one_thread
+    def reserve(self, points: ArrayLike) -> int:
+        """Allocate the blocks within the truncation distance of world points (N, 3), as a
+        frame seeing them would; returns how many blocks the map holds."""
+        pts = torch.as_tensor(points, device=self.device).reshape(-1, 3).float()
+        if pts.shape[0]:
+            touched_slots(self.grid, self.config, pts.T)
+        return self.grid.count
+
+    def _camera_rays(self, K: np.ndarray, size: Size) -> torch.Tensor:
+        """(H*W, 3) rays with z = 1, cached per camera."""
+        key = (K.tobytes(), size)
+        if key not in self._rays:
+            if len(self._rays) > 8:
+                self._rays.clear()
+            self._rays[key] = camera_rays(K, size, self.device)
+        return self._rays[key]
+
+    def _touch_rays(self, K: np.ndarray, size: Size, stride: int) -> torch.Tensor:
+        """(3, N) rays of every ``stride``-th pixel (rows and columns), cached per camera."""
+        key = (K.tobytes(), size, stride)
+        if key not in self._rays:
+            rays = self._camera_rays(K, size).view(size[1], size[0], 3)[::stride, ::stride]
+            self._rays[key] = rays.reshape(-1, 3).T.contiguous()
+        return self._rays[key]
+
+    # -- rendering ----------------------------------------------------------------------
+    @one_thread
+    def render(
+        self,
+        K: np.ndarray,
+        pose: np.ndarray,
+        size: Size,
+        with_probs: bool = False,
+        max_depth: float | None = None,
+    ) -> RenderResult:
+        """Ray cast every pixel of a ``size`` = (width, height) camera with intrinsics ``K``."""
+        K = check_intrinsics(K)
+        pose = check_pose(pose)
+        w, h = int(size[0]), int(size[1])
+        if w <= 0 or h <= 0:
+            raise InputError(f"render size {w}x{h}: width and height must be positive")
+        rays = self._camera_rays(K, (w, h))
+        if self.grid.count == 0:
+            zeros = np.zeros((h, w), np.float32)
+            probs = (
+                np.zeros((h, w, self.model.num_classes), np.float32)
+                if with_probs and self.model
+                else None
+            )
+            return RenderResult(zeros, np.zeros((h, w), np.uint8), zeros.copy(), probs)
+        if self._render_cache is None or self._render_cache.version != self.grid.version:
+            self._render_cache = RenderCache(self.grid, self.config)
+        return raycast(
+            self.grid,
+            self.config,
+            self.model,
+            self._render_cache,
+            K,
+            pose,
+            (w, h),
+            rays,
+            with_probs,
+            max_depth,
+        )
+
+    # -- inspection ---------------------------------------------------------------------
+    def voxel_log_probs(self, points: ArrayLike) -> torch.Tensor:
+        """Kimera's log-probabilities (N, 40) of the voxels holding world points (N, 3);
+        NaN rows where no voxel is allocated."""
+        if self.model is None:
+            raise InputError("this map stores no semantics (config.semantics is off)")
+        pts = torch.as_tensor(points, dtype=torch.float64, device=self.device).reshape(-1, 3)
+        pos = self.grid.lookup_voxels(torch.floor(pts / self.config.voxel_size).long())
+        safe = pos.clamp(min=0)
+        out = self.model.log_probs(self.grid.flat("scores")[safe], self.grid.flat("offset")[safe])
+        return torch.where((pos >= 0)[:, None], out, float("nan"))
+
+    def memory_stats(self) -> dict[str, Any]:
+        """Blocks, voxels and bytes, and what a dense grid over the same extent would need."""
+        g = self.grid
+        stats: dict[str, Any] = {"blocks": g.count, "voxels": g.count * g.voxels_per_block}
+        stats.update(g.memory_bytes())
+        if g.count:
+            c = g.coords[: g.count]
+            extent = (c.max(0).values - c.min(0).values + 1).prod().item()
+            stats["dense_bytes"] = int(extent) * stats["bytes_per_block"]
+        else:
+            stats["dense_bytes"] = 0
+        return stats
+
+    # -- persistence and export ---------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        from mapsam.mapping.storage import save_map
+
+        save_map(self, path)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> SemanticMap:
+        from mapsam.mapping.storage import load_map
+
+        return load_map(path, device)
+
+    def to_mesh(self) -> Mesh:
+        """The labelled zero surface (marching cubes), NYU40 vertex colours."""
+        from mapsam.mapping.mesh import extract_mesh
+
+        return extract_mesh(self)
