@@ -71,7 +71,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, tmp_path, monkeypat
     def fail(*args, **kwargs):
         raise AssertionError("recomputed a cached stage")
 
-    monkeypatch.setattr(stages, "write_prediction", fail)
+    monkeypatch.setattr(stages, "write_labels", fail)
     monkeypatch.setattr("mapsam.refinement.refine_image", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.integrate", fail)
     again = run_pipeline([scene], run, config(ckpt))
@@ -79,7 +79,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, tmp_path, monkeypat
 
     # a new strategy recomputes only the refinement
     monkeypatch.undo()
-    monkeypatch.setattr(stages, "write_prediction", fail)
+    monkeypatch.setattr(stages, "write_labels", fail)
     grid = run_pipeline([scene], run, config(ckpt, strategy="grid"))
     assert out.refined(0.1, RefineConfig(strategy="grid"), SIZE).is_dir() and refined.is_dir()
     g = grid["scenes"][scene.name]["evaluation"]

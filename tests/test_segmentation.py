@@ -12,11 +12,12 @@ import torch
 from mapsam import labels as nyu40
 from mapsam.cli import main
 from mapsam.data import Frame, Scene, SceneWriter
+from mapsam.data.label_folder import read_confidence
 from mapsam.errors import InputError
 from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 from mapsam.segmentation.config import AugmentConfig, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import SegmentationDataset, augment, scene_frames
-from mapsam.segmentation.inference import Segmenter, read_confidence
+from mapsam.segmentation.inference import Segmenter
 from mapsam.segmentation.model import build_model
 from mapsam.segmentation.train import class_weights, fit, train_source
 
@@ -373,7 +374,7 @@ def test_cli_train_source_then_segment(tmp_path, scene_dir, capsys):
     for i in labels.frame_ids:
         lab = read_single_channel(out / f"{i}.png", (np.uint8,), "labels")
         assert lab.shape == (48, 64) and lab.min() >= 1 and lab.max() <= 40
-        conf = read_confidence(out / "confidence" / f"{i}.png")
+        conf = read_confidence(out, i)
         assert conf.shape == (48, 64) and conf.min() > 0 and conf.max() <= 1
     assert main(["segment", str(scene_dir), "--checkpoint", str(tmp_path / "x.pt"),
                  "--out", str(out)]) == 2  # fmt: skip

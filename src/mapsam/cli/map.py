@@ -11,11 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from mapsam.cli.common import add_scene_arguments, print_json
-
-CONFIDENCE_DIR = "confidence"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,26 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def read_label_folder(folder: Path, frame_id: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """Labels (uint8 NYU40) of one frame and its confidence in [0, 1] when present."""
-    from mapsam import labels as nyu40
-    from mapsam.io import read_single_channel
-
-    path = folder / f"{frame_id}.png"
-    labels = nyu40.check_label_image(
-        read_single_channel(path, (np.uint8, np.uint16), "label image"), str(path)
-    )
-    conf_path = folder / CONFIDENCE_DIR / f"{frame_id}.png"
-    if not conf_path.exists():
-        return labels, None
-    raw = read_single_channel(conf_path, (np.uint8, np.uint16), "confidence image")
-    return labels, raw.astype(np.float32) / np.iinfo(raw.dtype).max
-
-
 def run(args: argparse.Namespace) -> int:
     import time
 
     from mapsam.config import from_args, to_dict
+    from mapsam.data.label_folder import read_confidence, read_labels
     from mapsam.data.scannet import Scene
     from mapsam.data.selection import select_frames
     from mapsam.device import pick_device
@@ -85,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         if source == "gt":
             labels = scene.read_gt(i)
         elif folder is not None:
-            labels, confidence = read_label_folder(folder, i)
+            labels, confidence = read_labels(folder, i), read_confidence(folder, i)
         smap.integrate(
             scene.read_depth(i), scene.K_depth, scene.read_pose(i), labels, confidence=confidence
         )

@@ -13,10 +13,6 @@ import argparse
 
 from mapsam.cli.common import add_scene_arguments, print_json
 
-CONFIDENCE_DIR = "confidence"
-DEPTH_DIR = "depth"
-CONFIDENCE_SCALE = 255
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("render", help="ray cast a semantic map into a scene's frames")
@@ -35,14 +31,13 @@ def run(args: argparse.Namespace) -> int:
     import time
     from pathlib import Path
 
-    import numpy as np
-
     from mapsam.camera import format_size
+    from mapsam.data.label_folder import write_depth, write_labels
     from mapsam.data.scannet import Scene
     from mapsam.data.selection import select_frames
     from mapsam.device import pick_device
     from mapsam.errors import InputError
-    from mapsam.io import write_image, write_json
+    from mapsam.io import write_json
     from mapsam.mapping import SemanticMap
     from mapsam.progress import progress
 
@@ -57,12 +52,9 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     for i in progress(sel.frames, f"{scene.name}: render"):
         r = smap.render(K, scene.read_pose(i), size)
-        write_image(out / f"{i}.png", r.label)
-        conf = np.round(np.clip(r.confidence, 0, 1) * CONFIDENCE_SCALE).astype(np.uint8)
-        write_image(out / CONFIDENCE_DIR / f"{i}.png", conf)
+        write_labels(out, i, r.label, r.confidence)
         if args.depth:
-            mm = np.clip(np.round(r.depth * 1000), 0, 65535).astype(np.uint16)
-            write_image(out / DEPTH_DIR / f"{i}.png", mm)
+            write_depth(out, i, r.depth)
         hit += int(r.hit.sum())
         labelled += int((r.label > 0).sum())
         pixels += r.label.size

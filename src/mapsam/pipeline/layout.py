@@ -25,8 +25,6 @@ from mapsam.refinement.config import RefineConfig, preset_string
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.json"
 SELECTION_FILE = "selection.json"
-CONFIDENCE_DIR = "confidence"
-DEPTH_DIR = "depth"
 
 
 def voxel_tag(voxel_size: float) -> str:
@@ -75,11 +73,3 @@ class SceneRun:
     @property
     def metrics(self) -> Path:
         return self.root / METRICS_FILE
-
-
-def label_path(stage_dir: Path, frame_id: int) -> Path:
-    return stage_dir / f"{frame_id}.png"
-
-
-def confidence_path(stage_dir: Path, frame_id: int) -> Path:
-    return stage_dir / CONFIDENCE_DIR / f"{frame_id}.png"

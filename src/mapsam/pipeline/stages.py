@@ -13,24 +13,23 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from mapsam import labels as nyu40
+from mapsam.data.label_folder import (
+    confidence_path,
+    label_path,
+    read_confidence,
+    read_labels,
+    write_depth,
+    write_labels,
+)
 from mapsam.data.scannet import Scene
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.io import read_single_channel, write_image
-from mapsam.pipeline.layout import DEPTH_DIR, confidence_path, label_path
+from mapsam.io import write_image
 from mapsam.pipeline.stage_dir import StageDir
 from mapsam.progress import progress
-from mapsam.segmentation.inference import Segmenter, read_confidence, write_prediction
+from mapsam.segmentation.inference import Segmenter
 
 MAP_FILE = "map.npz"
 MESH_FILE = "mesh.ply"
-
-
-def read_labels(stage_dir: Path, frame_id: int) -> np.ndarray:
-    path = label_path(stage_dir, frame_id)
-    return nyu40.check_label_image(read_single_channel(path, (np.uint8,), "label image"), str(path))
 
 
 def _missing(stage_dir: Path, ids: list[int], with_confidence: bool = True) -> list[int]:
@@ -64,7 +63,7 @@ def segment(scene: Scene, ids: list[int], stage: StageDir, segmenter: Segmenter)
         for batch, pred in segmenter.predict_scene(scene, todo, desc=f"{scene.name}: segment"):
             conf = pred.confidence
             for k, i in enumerate(batch):
-                write_prediction(stage.path, i, pred.labels[k], conf[k])
+                write_labels(stage.path, i, pred.labels[k], conf[k])
 
     summary = _timed(stage, todo, work)
     stage.finish(summary)
@@ -85,7 +84,7 @@ def integrate(scene: Scene, ids: list[int], labels_dir: Path, stage: StageDir, m
             scene.K_depth,
             scene.read_pose(i),
             labels=read_labels(labels_dir, i),
-            confidence=read_confidence(confidence_path(labels_dir, i)),
+            confidence=read_confidence(labels_dir, i),
         )
     seconds = time.perf_counter() - start
     smap.save(stage.path / MAP_FILE)
@@ -112,16 +111,12 @@ def render(scene: Scene, ids: list[int], smap_loader: Callable[[], Any], stage: 
         smap = smap_loader() if todo else None
         for i in progress(todo, f"{scene.name}: render"):
             result = smap.render(scene.K_color, scene.read_pose(i), scene.working_size)
-            write_image(stage.path / DEPTH_DIR / f"{i}.png", _depth_mm(result.depth))
-            write_prediction(stage.path, i, result.label, result.confidence)
+            write_depth(stage.path, i, result.depth)
+            write_labels(stage.path, i, result.label, result.confidence)
 
     summary = _timed(stage, todo, work)
     stage.finish(summary)
     return summary
-
-
-def _depth_mm(depth: np.ndarray) -> np.ndarray:
-    return np.clip(np.round(depth * 1000), 0, 65535).astype(np.uint16)
 
 
 def refine(
@@ -150,7 +145,7 @@ def refine(
         for i in progress(todo, f"{scene.name}: refine"):
             conf = None
             if refine_cfg.confidence_threshold is not None:
-                conf = read_confidence(confidence_path(pseudo_dir, i))
+                conf = read_confidence(pseudo_dir, i)
             result = refine_image(
                 segmenter,
                 rgb_scene.read_rgb(i),

@@ -18,18 +18,15 @@ import torch
 from torch import nn
 
 from mapsam import labels as nyu40
+from mapsam.data.label_folder import write_labels
 from mapsam.data.scannet import Scene
 from mapsam.device import pick_device
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.io import read_single_channel, write_image, write_json
+from mapsam.io import write_json
 from mapsam.progress import progress
 from mapsam.segmentation.checkpoint import load_checkpoint
 from mapsam.segmentation.model import to_input
-
-CONFIDENCE_DIR = "confidence"
-CONFIDENCE_SCALE = 255
-"""Confidence PNGs hold round(255 * max probability) as uint8."""
 
 
 @dataclass
@@ -124,21 +121,6 @@ def evaluate(segmenter: Segmenter, samples: Sequence) -> ConfusionMatrix:
     return cm
 
 
-def write_prediction(
-    out_dir: Path, frame_id: int, labels: np.ndarray, confidence: np.ndarray
-) -> None:
-    """Write one frame's label PNG and confidence PNG (the layout in the module docstring)."""
-    write_image(out_dir / f"{frame_id}.png", labels)
-    conf = np.round(np.clip(confidence, 0, 1) * CONFIDENCE_SCALE).astype(np.uint8)
-    write_image(out_dir / CONFIDENCE_DIR / f"{frame_id}.png", conf)
-
-
-def read_confidence(path: str | Path) -> np.ndarray:
-    """A confidence PNG back as float32 probabilities in [0, 1]."""
-    raw = read_single_channel(path, (np.uint8,), "confidence map")
-    return raw.astype(np.float32) / CONFIDENCE_SCALE
-
-
 def _gt_reader(scene: Scene, frame_id: int | None) -> tuple[bool, str | None]:
     """Whether GT can be scored; raw ScanNet GT without its id mapping is not an error here."""
     if frame_id is None or not scene.has_gt:
@@ -171,7 +153,7 @@ def segment_scene(
     for batch, pred in segmenter.predict_scene(scene, ids):
         confidence = pred.confidence
         for k, i in enumerate(batch):
-            write_prediction(out_dir, i, pred.labels[k], confidence[k])
+            write_labels(out_dir, i, pred.labels[k], confidence[k])
             gt = scene.read_gt(i) if score else None
             if gt is not None:
                 cm.update(pred.labels[k], gt)
