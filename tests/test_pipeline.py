@@ -8,7 +8,6 @@ import shutil
 import pytest
 
 from mapsam.errors import InputError
-from mapsam.pipeline import stages
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.layout import SceneRun
 from mapsam.pipeline.run import run_pipeline
@@ -34,6 +33,14 @@ def tiny_inputs(tmp_path_factory):
     return scene, ckpt
 
 
+@pytest.fixture(scope="module")
+def clean_run(tiny_inputs, tmp_path_factory):
+    """One uninterrupted run, shared by the tests that compare against it."""
+    scene, ckpt = tiny_inputs
+    run = tmp_path_factory.mktemp("clean") / "run"
+    return run, run_pipeline([scene], run, config(ckpt))
+
+
 def config(ckpt, **refine) -> RunConfig:
     cfg = RunConfig()
     cfg.frames.size = SIZE
@@ -46,10 +53,9 @@ def config(ckpt, **refine) -> RunConfig:
     return cfg
 
 
-def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, tmp_path, monkeypatch):
+def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, clean_run, monkeypatch):
     scene, ckpt = tiny_inputs
-    run = tmp_path / "run"
-    result = run_pipeline([scene], run, config(ckpt))
+    run, result = clean_run
     out = SceneRun(run, scene.name)
     sel = json.loads(out.selection.read_text())
     rendered = sel["frames"][::3]
@@ -71,24 +77,26 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, tmp_path, monkeypat
     def fail(*args, **kwargs):
         raise AssertionError("recomputed a cached stage")
 
-    monkeypatch.setattr(stages, "write_labels", fail)
-    monkeypatch.setattr("mapsam.refinement.refine_image", fail)
+    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.integrate", fail)
+    monkeypatch.setattr("mapsam.mapping.SemanticMap.render", fail)
+    monkeypatch.setattr("mapsam.refinement.refine_image", fail)
     again = run_pipeline([scene], run, config(ckpt))
     assert again["scenes"][scene.name]["evaluation"] == m["evaluation"]
 
     # a new strategy recomputes only the refinement
     monkeypatch.undo()
-    monkeypatch.setattr(stages, "write_labels", fail)
+    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", fail)
+    monkeypatch.setattr("mapsam.mapping.SemanticMap.render", fail)
     grid = run_pipeline([scene], run, config(ckpt, strategy="grid"))
     assert out.refined(0.1, RefineConfig(strategy="grid"), SIZE).is_dir() and refined.is_dir()
     g = grid["scenes"][scene.name]["evaluation"]
     assert g["pseudo"] == m["evaluation"]["pseudo"]
 
 
-def test_interrupted_run_resumes_to_the_same_metrics(tiny_inputs, tmp_path, monkeypatch):
+def test_interrupted_run_resumes_to_the_same_metrics(tiny_inputs, clean_run, tmp_path, monkeypatch):
     scene, ckpt = tiny_inputs
-    clean = run_pipeline([scene], tmp_path / "clean", config(ckpt))
+    _, clean = clean_run
     import mapsam.refinement as refinement
 
     real, calls = refinement.refine_image, []

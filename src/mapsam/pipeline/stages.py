@@ -23,7 +23,6 @@ from mapsam.data.label_folder import (
 )
 from mapsam.data.scannet import Scene
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.io import write_image
 from mapsam.pipeline.stage_dir import StageDir
 from mapsam.progress import progress
 from mapsam.segmentation.inference import Segmenter
@@ -158,7 +157,7 @@ def refine(
                 totals[k] = totals.get(k, 0.0) + v
             prompts += len(result.plans)
             write_json(stage.path / "records" / f"{i}.json", {"frame": i, **result.record()})
-            write_image(label_path(stage.path, i), result.labels)
+            write_labels(stage.path, i, result.labels)
 
     summary = _timed(stage, todo, work)
     n = max(len(todo), 1)
