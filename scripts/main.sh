@@ -12,10 +12,10 @@ CKPT=models/source_efficientnet_lite0.pt
 for domain in target-A target-B; do
     scene="$OUT/data/${domain}_0000"
     [ -f "$scene/recipe.json" ] || "$MAPSAM" generate "$OUT/data" --domain "$domain" --scenes 1 \
-        --frames 120 --seed 7 --preview
+        --frames 90 --seed 7 --preview
 done
 "$MAPSAM" info "$OUT/data/target-A_0000"
 "$MAPSAM" run "$OUT"/data/target-A_0000 "$OUT"/data/target-B_0000 --checkpoint "$CKPT" \
-    --voxel 0.05 --strategy calc --preset erd+nWm+Ns --every 2 --out "$OUT/run"
+    --voxel 0.05 --strategy calc --preset erd+nWm+Ns --every 3 --out "$OUT/run"
 "$MAPSAM" report "$OUT/run"
 echo "Done. Open $OUT/run/report.html (summary: $OUT/run/report.md)."
