@@ -17,6 +17,7 @@ import numpy as np
 from scipy import ndimage
 
 from mapsam.camera import pixel_grid
+from mapsam.data.scannet import DEPTH_SHIFT
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,7 @@ class DepthSensor:
         cfg = self.cfg
         depth = np.where(no_return, 0, z).astype(np.float32)
         if self.bank is None:
-            return np.round(depth * 1000) / 1000
+            return np.round(depth * DEPTH_SHIFT) / DEPTH_SHIFT
         rays_world = self.rays @ pose[:3, :3].T.astype(np.float32)
         cos = np.abs(np.einsum("hwc,hwc->hw", rays_world, normal))
         graze = np.cos(np.radians(cfg.grazing_deg))
@@ -103,7 +104,7 @@ class DepthSensor:
         drop = self.bank.crop("uniform", rng) < p_drop
         noisy = depth + self.bank.crop("normal", rng) * depth_sigma(depth, cfg)
         noisy[drop | (depth < cfg.min_depth) | (depth > cfg.max_depth)] = 0
-        return np.round(noisy * 1000) / 1000
+        return np.round(noisy * DEPTH_SHIFT) / DEPTH_SHIFT
 
 
 def exposure_gains(
