@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mapsam import labels as nyu40
 from mapsam.data import Frame, SceneWriter
 
 
@@ -46,6 +47,35 @@ def write_tiny_scene(
         writer.write(f)
         frames.append(f)
     return frames
+
+
+COLOURS = {1: (200, 190, 170), 2: (90, 60, 40), 7: (30, 120, 200), 5: (220, 40, 40)}
+
+
+def write_coloured_scene(
+    root: Path, frames: int = 8, seed: int = 0, size: tuple[int, int] = (64, 48)
+) -> Path:
+    """Wall above a floor band, a table and a chair rectangle at random places; exact GT."""
+    rng = np.random.default_rng(seed)
+    writer = SceneWriter(root, color_ext="png")
+    w, h = size
+    K = np.array([[50.0, 0, w / 2 - 0.5], [0, 50.0, h / 2 - 0.5], [0, 0, 1]])
+    for i in range(frames):
+        gt = np.full((h, w), nyu40.ID["wall"], np.uint8)
+        gt[int(h * rng.uniform(0.55, 0.75)) :] = nyu40.ID["floor"]
+        for cls in (nyu40.ID["table"], nyu40.ID["chair"]):
+            x0, y0 = rng.integers(0, w - 20), rng.integers(5, h - 15)
+            gt[y0 : y0 + rng.integers(8, 15), x0 : x0 + rng.integers(10, 20)] = cls
+        gt[:2, :3] = nyu40.UNKNOWN
+        rgb = np.zeros((h, w, 3), np.float64)
+        for cls, colour in COLOURS.items():
+            rgb[gt == cls] = colour
+        rgb = np.clip(rgb + rng.normal(0, 8, rgb.shape), 0, 255).astype(np.uint8)
+        pose = np.eye(4)
+        pose[0, 3] = 0.1 * i
+        depth = np.full((h, w), 2.0, np.float32)
+        writer.write(Frame(i, rgb, depth, pose, K, K, gt))
+    return root
 
 
 @pytest.fixture

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import write_coloured_scene
 from mapsam import labels as nyu40
 from mapsam.cli import main
-from mapsam.data import Frame, Scene, SceneWriter
+from mapsam.data import Scene
 from mapsam.data.label_folder import read_confidence
 from mapsam.errors import InputError
 from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
@@ -23,36 +24,11 @@ from mapsam.segmentation.train import class_weights, fit, train_source
 
 SIZE = (64, 48)
 CLASSES = (nyu40.ID["wall"], nyu40.ID["floor"], nyu40.ID["table"], nyu40.ID["chair"])
-COLOURS = {1: (200, 190, 170), 2: (90, 60, 40), 7: (30, 120, 200), 5: (220, 40, 40)}
-
-
-def write_scene(root: Path, frames: int = 8, seed: int = 0) -> Path:
-    """Wall above a floor band, a table and a chair rectangle at random places; exact GT."""
-    rng = np.random.default_rng(seed)
-    writer = SceneWriter(root, color_ext="png")
-    w, h = SIZE
-    K = np.array([[50.0, 0, w / 2 - 0.5], [0, 50.0, h / 2 - 0.5], [0, 0, 1]])
-    for i in range(frames):
-        gt = np.full((h, w), nyu40.ID["wall"], np.uint8)
-        gt[int(h * rng.uniform(0.55, 0.75)) :] = nyu40.ID["floor"]
-        for cls in (nyu40.ID["table"], nyu40.ID["chair"]):
-            x0, y0 = rng.integers(0, w - 20), rng.integers(5, h - 15)
-            gt[y0 : y0 + rng.integers(8, 15), x0 : x0 + rng.integers(10, 20)] = cls
-        gt[:2, :3] = nyu40.UNKNOWN
-        rgb = np.zeros((h, w, 3), np.float64)
-        for cls, colour in COLOURS.items():
-            rgb[gt == cls] = colour
-        rgb = np.clip(rgb + rng.normal(0, 8, rgb.shape), 0, 255).astype(np.uint8)
-        pose = np.eye(4)
-        pose[0, 3] = 0.1 * i
-        depth = np.full((h, w), 2.0, np.float32)
-        writer.write(Frame(i, rgb, depth, pose, K, K, gt))
-    return root
 
 
 @pytest.fixture(scope="module")
 def scene_dir(tmp_path_factory) -> Path:
-    return write_scene(tmp_path_factory.mktemp("seg") / "scene")
+    return write_coloured_scene(tmp_path_factory.mktemp("seg") / "scene")
 
 
 @pytest.fixture(scope="module")
@@ -250,6 +226,27 @@ def test_augmentation_moves_image_and_labels_together():
     assert match.sum() > 0.9 * known.sum()
 
 
+def test_crops_keep_image_and_labels_aligned_at_full_scale():
+    labels = np.ones((48, 64), np.uint8)
+    labels[10:30, 20:50] = 7
+    rgb = nyu40.PALETTE[labels]
+    cfg = AugmentConfig(
+        rotate_deg=0, flip=0, brightness=0, contrast=0, saturation=0, hue=0, crop=0.5
+    )
+    seen = set()
+    for seed in range(8):
+        out_rgb, out_labels = augment(
+            torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(labels), cfg,
+            np.random.default_rng(seed),
+        )  # fmt: skip
+        assert out_rgb.shape == (3, 24, 32) and out_labels.shape == (24, 32)
+        assert np.array_equal(out_rgb.permute(1, 2, 0).numpy(), nyu40.PALETTE[out_labels.numpy()])
+        seen.add(int((out_labels == 7).sum()))
+    assert len(seen) > 1, "crops land at different places"
+    with pytest.raises(InputError, match="crop share 0"):
+        SegmentationDataset([object()], AugmentConfig(crop=0))
+
+
 def test_dataset_targets_and_seeded_augmentation(scene):
     samples = scene_frames(scene)
     assert [s.frame_id for s in samples] == scene.frame_ids
@@ -400,7 +397,7 @@ def test_segment_scene_without_usable_gt_still_writes_labels(tmp_path, lite):
     from mapsam.io import write_json
     from mapsam.segmentation.inference import segment_scene
 
-    root = write_scene(tmp_path / "raw", frames=2)
+    root = write_coloured_scene(tmp_path / "raw", frames=2)
     write_json(root / "mapsam.json", {"label_space": "scannet"})  # raw ids, no mapping given
     summary = segment_scene(Segmenter(lite, "cpu"), Scene(root, size=SIZE), tmp_path / "out")
     assert summary["evaluation"] is None and "label-map" in summary["not_scored"]

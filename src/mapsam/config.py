@@ -45,27 +45,28 @@ def _parser_for(tp: Any) -> Any:
     return tp
 
 
-def _walk(cls: type) -> typing.Iterator[tuple[dataclasses.Field, Any]]:
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
+def _walk(cfg: Any) -> typing.Iterator[tuple[dataclasses.Field, Any, Any]]:
+    """(field, type, default) of every leaf field; defaults come from the instance ``cfg``,
+    so a parent that builds a nested config with other defaults shows those."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
-            yield from _walk(tp)
+            yield from _walk(getattr(cfg, f.name))
         else:
-            yield f, tp
+            yield f, tp, getattr(cfg, f.name)
 
 
 def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
     """Add a ``--flag`` for every (nested) field of ``cls`` except those in ``skip``."""
     group = parser.add_argument_group(cls.__name__)
     seen = set(skip)
-    for f, tp in _walk(cls):
+    for f, tp, default in _walk(cls()):
         if f.name in seen:
             continue
         seen.add(f.name)
         flag = "--" + f.name.replace("_", "-")
         inner, _ = _unwrap_optional(tp)
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         shown = format_size(default) if inner == tuple[int, int] and default else default
         help_text = f"{f.metadata.get('help', '')} (default: {shown})"
         choices = f.metadata.get("choices")
@@ -100,20 +101,21 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
             )
 
 
-def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any]) -> C:
+def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any], base: C | None = None) -> C:
     """Build ``cls`` (and its nested configs) from parsed flags or a dict saved by to_dict.
 
-    Keys that are missing keep the dataclass default, so adding a field never breaks an old
-    run record.
+    Keys that are missing keep the default (of ``base``, else of ``cls()``), so adding a field
+    never breaks an old run record.
     """
     values = vars(ns) if isinstance(ns, argparse.Namespace) else ns
+    base = base if base is not None else cls()
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
             nested = values.get(f.name) if isinstance(values.get(f.name), dict) else values
-            kwargs[f.name] = from_args(tp, nested)
+            kwargs[f.name] = from_args(tp, nested, getattr(base, f.name))
         elif f.name in values:
             value = values[f.name]
             inner, _ = _unwrap_optional(tp)
@@ -122,7 +124,7 @@ def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any]) -> C:
             elif value is not None and inner is Path:
                 value = Path(value)
             kwargs[f.name] = value
-    return cls(**kwargs)
+    return dataclasses.replace(base, **kwargs)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

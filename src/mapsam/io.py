@@ -105,6 +105,18 @@ def write_matrix(path: str | Path, matrix: np.ndarray) -> None:
         tmp.write_text("\n".join(rows) + "\n")
 
 
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """Write a file (a PNG figure, ...) atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """Write a text file (a report, ...) atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
 def write_json(path: str | Path, obj: Any) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")

@@ -27,6 +27,9 @@ COMMANDS = (
     "mapsam.cli.run",
     "mapsam.cli.experiment",
     "mapsam.cli.report",
+    "mapsam.cli.adapt",
+    "mapsam.cli.adapt_report",
+    "mapsam.cli.online",
 )
 """Command modules, in the order ``mapsam --help`` lists them."""
 

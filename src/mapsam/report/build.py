@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 from mapsam import labels as nyu40
-from mapsam.io import atomic_path
+from mapsam.io import write_bytes, write_text
 from mapsam.report import figures, panels
 from mapsam.report.results import CellResult, Results, load_results
 from mapsam.report.tables import all_tables
@@ -72,8 +72,7 @@ def write_report(run_root: str | Path) -> tuple[Path, Path]:
     if matrix and any(c.deltas() for c in matrix):
         chart = figures.delta_bars(res, matrix, "Refined − pseudo per scene (thesis Figure 4.1)")
         body += ["<h2>Per-scene gain of refinement</h2>", _img(chart, "delta bar chart")]
-        with atomic_path(res.root / "delta_per_scene.png") as tmp:
-            tmp.write_bytes(chart)
+        write_bytes(res.root / "delta_per_scene.png", chart)
         md.append("![refined minus pseudo per scene](delta_per_scene.png)\n")
     pair = _panel_pair(res)
     if pair:
@@ -93,8 +92,7 @@ def write_report(run_root: str | Path) -> tuple[Path, Path]:
                     _img(data, title),
                 ]
                 name = f"panels_{kind}.png"
-                with atomic_path(res.root / name) as tmp:
-                    tmp.write_bytes(data)
+                write_bytes(res.root / name, data)
                 md.append(f"### {title}\n\n![{title}]({name})\n")
         body.append(_legend(res))
     record = {"run": res.config, "experiment": res.experiment}
@@ -107,8 +105,6 @@ def write_report(run_root: str | Path) -> tuple[Path, Path]:
         f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>"
     )
     html_path, md_path = res.root / REPORT_HTML, res.root / REPORT_MD
-    with atomic_path(html_path) as tmp:
-        tmp.write_text(page)
-    with atomic_path(md_path) as tmp:
-        tmp.write_text("\n".join(md))
+    write_text(html_path, page)
+    write_text(md_path, "\n".join(md))
     return html_path, md_path

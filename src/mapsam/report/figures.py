@@ -9,7 +9,7 @@ import numpy as np
 from mapsam.report.results import CellResult, Results
 
 
-def _png(fig) -> bytes:
+def figure_png(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     return buf.getvalue()
@@ -38,6 +38,6 @@ def delta_bars(res: Results, cells: list[CellResult], title: str) -> bytes:
     ax.set_title(title)
     ax.legend(fontsize=7, ncol=2)
     ax.grid(axis="y", alpha=0.3)
-    data = _png(fig)
+    data = figure_png(fig)
     plt.close(fig)
     return data

@@ -27,6 +27,11 @@ class AugmentConfig:
     contrast: float = option(0.3, "colour jitter: contrast factor range +-")
     saturation: float = option(0.3, "colour jitter: saturation factor range +-")
     hue: float = option(0.05, "colour jitter: hue shift range +- (fraction of the hue circle)")
+    crop: float = option(
+        1.0,
+        "train on random crops of this share of width and height (1 = whole frames); "
+        "0.5 makes steps ~4x cheaper on a CPU while objects keep their size in pixels",
+    )
 
 
 @dataclass

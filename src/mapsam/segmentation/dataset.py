@@ -88,6 +88,11 @@ def augment(
         angle = float(rng.uniform(-cfg.rotate_deg, cfg.rotate_deg))
         rgb = TF.rotate(rgb, angle, InterpolationMode.BILINEAR, fill=0)
         labels = TF.rotate(labels, angle, InterpolationMode.NEAREST, fill=nyu40.UNKNOWN)
+    if cfg.crop < 1:
+        h, w = labels.shape[-2:]
+        ch, cw = max(1, round(h * cfg.crop)), max(1, round(w * cfg.crop))
+        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        rgb, labels = rgb[:, y0 : y0 + ch, x0 : x0 + cw], labels[:, y0 : y0 + ch, x0 : x0 + cw]
     # Like torchvision's ColorJitter: each factor drawn from its range, applied in random order.
     jitters = [
         (TF.adjust_brightness, 1 + rng.uniform(-cfg.brightness, cfg.brightness)),
@@ -118,6 +123,8 @@ class SegmentationDataset(Dataset):
     ) -> None:
         if not samples:
             raise InputError("no training frames (no frame with labels was selected)")
+        if augmentation is not None and not 0 < augmentation.crop <= 1:
+            raise InputError(f"crop share {augmentation.crop}: must be in (0, 1]")
         self.samples = list(samples)
         self.augmentation = augmentation
         self.seed = seed

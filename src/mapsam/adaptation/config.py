@@ -1,0 +1,87 @@
+"""Settings of continual adaptation (``mapsam adapt``) and of the online loop (``mapsam online``).
+
+Defaults are the published ones (DESIGN.md, Liu et al.): Adam 1e-5, batch 4, a replay buffer
+of 100 frames spread evenly over earlier scenes plus 10% of the source set, mixed 1:1 with the
+current scene's frames, and source training's augmentation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from mapsam.camera import Size
+from mapsam.config import option
+from mapsam.data.scannet import DEFAULT_SIZE
+from mapsam.mapping.config import MapConfig
+from mapsam.refinement.backends import SegmenterConfig
+from mapsam.refinement.config import RefineConfig
+from mapsam.segmentation.config import AugmentConfig, TrainConfig
+
+LabelSource = Literal["refined", "pseudo"]
+
+
+def _adapt_train() -> TrainConfig:
+    return TrainConfig(epochs=5, batch_size=4, lr=1e-5)
+
+
+@dataclass
+class ReplayConfig:
+    """What is mixed into each scene's training frames so that earlier knowledge stays."""
+
+    replay: int = option(100, "replay buffer size: frames spread evenly over earlier scenes")
+    source_fraction: float = option(
+        0.1, "share of the source training frames added to the replay pool (0 = none)"
+    )
+    mix: float = option(
+        1.0, "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay)"
+    )
+
+
+@dataclass
+class AdaptConfig:
+    """Fine-tuning DeepLabV3 scene after scene on its own pseudo or refined labels."""
+
+    labels: LabelSource = option("refined", "train on the pipeline's refined or pseudo labels")
+    labels_from: Path | None = option(
+        None,
+        "a finished `mapsam run` folder whose label folders are used (default: label each "
+        "scene here with the model as adapted so far, by the full pipeline)",
+    )
+    pipeline_config: Path | None = option(
+        None, "RUN/config.json of `mapsam run` giving map/refine settings when labelling here"
+    )
+    size: Size = option(DEFAULT_SIZE, "working resolution WIDTHxHEIGHT of training and scoring")
+    train: TrainConfig = field(default_factory=_adapt_train)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+
+
+@dataclass
+class OnlineConfig:
+    """The streaming loop: what happens to each incoming frame, and when training runs."""
+
+    integrate_every: int = option(3, "integrate every k-th frame into the map")
+    keyframe_every: int = option(6, "render and refine every k-th frame into a training label")
+    train_every: int = option(30, "start a training round after this many new frames")
+    round_steps: int = option(10, "optimizer steps per training round")
+    min_keyframes: int = option(4, "keyframes needed before the first round")
+    buffer: int = option(200, "keyframes kept for training (oldest dropped first)")
+    labels: LabelSource = option("refined", "train on refined (SAM) or pseudo (map) labels")
+    background: bool = option(
+        True, "train in a background thread (off: interleaved, each round runs inside push)"
+    )
+    eval_every: int = option(10, "score the live model on every k-th frame that has GT")
+    train: TrainConfig = field(default_factory=_adapt_train)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+@dataclass
+class OnlineRunConfig:
+    """Everything ``mapsam online`` is told: the loop, the map, refinement and SAM."""
+
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    sam: SegmenterConfig = field(default_factory=SegmenterConfig)

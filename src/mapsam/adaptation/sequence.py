@@ -1,0 +1,260 @@
+"""``adapt_sequence``: fine-tune DeepLabV3 on each scene in turn, with replay; score forgetting.
+
+For scene k the network starts from the weights adapted on scenes 0..k-1 and trains on the
+scene's own labels (pseudo or refined, never GT) for the frames before its validation part,
+mixed 1:1 with a replay pool (earlier scenes' training frames + a share of the source set).
+Scores are mIoU against GT on each scene's validation frames (the last 20% of its valid frames,
+which the evaluation protocol keeps out of the pseudo-label study): before and after adapting on
+it, and, at the end, on every scene and on the source validation set, next to the unadapted
+source model's. Each scene's checkpoint is written as it trains, so a killed run resumes where
+it stopped and ends with the same weights.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from mapsam.adaptation.config import AdaptConfig
+from mapsam.adaptation.replay import mixed_plan, replay_pool
+from mapsam.config import from_args, to_dict
+from mapsam.data.label_folder import label_path
+from mapsam.data.scannet import Scene
+from mapsam.data.selection import select_frames, split_valid
+from mapsam.device import pick_device, seed_everything
+from mapsam.errors import InputError
+from mapsam.evaluation import ConfusionMatrix
+from mapsam.io import read_json, write_json
+from mapsam.pipeline.layout import SceneRun
+from mapsam.segmentation.checkpoint import load_checkpoint
+from mapsam.segmentation.dataset import (
+    LabelledFrame,
+    SegmentationDataset,
+    read_labels,
+    scene_frames,
+)
+from mapsam.segmentation.inference import Segmenter, evaluate
+from mapsam.segmentation.train import fit
+
+METRICS_FILE = "adapt.json"
+FIGURE_FILE = "adapt.png"
+LABELS_DIR = "labels"
+"""Inside the adaptation run: the pipeline run that labels scenes when no --labels-from is given."""
+
+
+@dataclass
+class SceneSplit:
+    """A scene's frames for adaptation: ``train`` (labelled, before validation) and ``val`` (GT)."""
+
+    scene: Scene
+    train: list[int]
+    val: list[int]
+
+
+def split_scene(scene: Scene, label_dir: Path) -> SceneSplit:
+    """Train on labelled frames before the validation part; validate on the last 20% of valid
+    frames (no GT: the last 20% of tracked frames are left out and nothing is scored)."""
+    sel = select_frames(scene)
+    if sel.validation:
+        val = sel.validation
+        region = [i for i in sel.frames if i < val[0]]
+    else:
+        val, region = [], split_valid(sel.frames)[0]
+    train = [i for i in region if label_path(label_dir, i).is_file()]
+    return SceneSplit(scene, train, val)
+
+
+def checkpoint_path(root: Path, position: int, scene_name: str) -> Path:
+    return root / "checkpoints" / f"{position:02d}_{scene_name}.pt"
+
+
+def score(model: nn.Module, samples: Sequence[LabelledFrame], device: torch.device) -> float | None:
+    """mIoU (%) of the model on GT-labelled samples; None when there are none."""
+    if not samples:
+        return None
+    return 100 * evaluate(Segmenter(model, device, batch_size=4), samples).miou
+
+
+def score_labels(samples: Sequence[LabelledFrame]) -> float | None:
+    """mIoU of the training labels themselves against GT (how good the teacher was)."""
+    cm = ConfusionMatrix()
+    scored = False
+    for s in samples:
+        truth = s.scene.read_gt(s.frame_id) if s.scene.has_gt else None
+        if truth is not None and truth.any():
+            cm.update(read_labels(s), truth)
+            scored = True
+    return 100 * cm.miou if scored else None
+
+
+class SceneLabeller:
+    """Labels a scene with the full pipeline (segment, map, render, refine) using the model as
+    adapted so far; outputs live in ``RUN/labels`` and are reused on resume."""
+
+    def __init__(self, root: Path, cfg: AdaptConfig, device: torch.device) -> None:
+        from mapsam.pipeline.config import RunConfig
+
+        self.root = root / LABELS_DIR
+        record = read_json(cfg.pipeline_config, "pipeline config") if cfg.pipeline_config else {}
+        self.run_cfg = from_args(RunConfig, record)
+        self.run_cfg.frames.size = cfg.size
+        self.labels = cfg.labels
+        self.device = device
+        self._sam = None
+
+    def __call__(self, scene_dir: Path, model: nn.Module, weights: Path) -> Path:
+        from mapsam.pipeline.run import Models, file_sha256, run_scene
+        from mapsam.refinement.backends import build_segmenter
+
+        if self._sam is None:
+            self._sam = build_segmenter(self.run_cfg.sam)
+        segmenter = Segmenter(model, self.device, batch_size=self.run_cfg.network.batch_size)
+        models = Models(segmenter, self._sam, file_sha256(weights))
+        metrics = run_scene(scene_dir, self.root, self.run_cfg, models)
+        return self.root / metrics["dirs"][self.labels]
+
+
+def labels_from_run(run_root: Path, scene_name: str, labels: str) -> Path:
+    """The label folder a finished ``mapsam run`` made for a scene."""
+    metrics = read_json(SceneRun(run_root, scene_name).metrics, f"{scene_name}'s pipeline metrics")
+    folder = Path(run_root) / metrics["dirs"][labels]
+    if not folder.is_dir():
+        raise InputError(f"{folder}: {labels} label folder of {scene_name} not found")
+    return folder
+
+
+def _mean(values: Sequence[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return statistics.fmean(kept) if kept else None
+
+
+def summarize(record: dict[str, Any]) -> dict[str, Any]:
+    """Mean before/after gain per scene, forgetting of earlier scenes, drop on source val."""
+    steps = record["steps"]
+    gains = [s["after"] - s["before"] for s in steps if s["after"] is not None]
+    out: dict[str, Any] = {
+        "mean_source_model": _mean([record["baseline"]["scenes"][s["scene"]] for s in steps]),
+        "mean_before": _mean([s["before"] for s in steps]),
+        "mean_after": _mean([s["after"] for s in steps]),
+        "mean_gain": _mean(gains),
+    }
+    final = record.get("final")
+    if final:
+        out["mean_final"] = _mean(list(final["scenes"].values()))
+        out["forgetting"] = _mean(
+            [s["after"] - final["scenes"][s["scene"]] for s in steps[:-1] if s["after"] is not None]
+        )
+        base, now = record["baseline"]["source_val"], final["source_val"]
+        out["source_val_change"] = now - base if base is not None and now is not None else None
+    return out
+
+
+def adapt_sequence(
+    scene_dirs: Sequence[str | Path],
+    checkpoint: str | Path,
+    out: str | Path,
+    cfg: AdaptConfig,
+    source_train: Sequence[str | Path] = (),
+    source_val: Sequence[str | Path] = (),
+    on_scene: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Adapt ``checkpoint`` on ``scene_dirs`` in order; writes ``OUT/adapt.json`` (see module)."""
+    root = Path(out)
+    if len(scene_dirs) == 0:
+        raise InputError("no scenes to adapt on")
+    scenes = [Scene(d, size=cfg.size) for d in scene_dirs]
+    names = [s.name for s in scenes]
+    if len(set(names)) != len(names):
+        raise InputError(f"scene folder names must be unique, got {names}")
+    sources = [Scene(d, size=cfg.size) for d in source_train]
+    source_frames = [f for s in sources for f in scene_frames(s, select_frames(s).valid)]
+    source_val_frames = [
+        f for s in (Scene(d, size=cfg.size) for d in source_val) for f in scene_frames(s)
+    ]
+    device = pick_device(cfg.train.device)
+    seed_everything(cfg.train.seed)
+    ckpt = load_checkpoint(checkpoint, device=device)
+    model = ckpt.model
+    labeller = SceneLabeller(root, cfg, device) if cfg.labels_from is None else None
+
+    val_sets = {s.name: scene_frames(s, select_frames(s).validation) for s in scenes}
+    record: dict[str, Any] = {
+        "config": to_dict(cfg),
+        "checkpoint": str(Path(checkpoint).resolve()),
+        "scenes": [str(s.root.resolve()) for s in scenes],
+        "source_train": [str(s.root.resolve()) for s in sources],
+        "source_val": [str(Path(d).resolve()) for d in source_val],
+        "baseline": {
+            "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
+            "source_val": score(model, source_val_frames, device),
+        },
+        "steps": [],
+    }
+    earlier: list[list[LabelledFrame]] = []
+    weights = Path(checkpoint)
+    for k, scene in enumerate(scenes):
+        start = time.perf_counter()
+        if labeller is not None:
+            label_dir = labeller(scene.root, model, weights)
+        else:
+            label_dir = labels_from_run(cfg.labels_from, scene.name, cfg.labels)
+        split = split_scene(scene, label_dir)
+        if len(split.train) < cfg.train.batch_size:
+            raise InputError(
+                f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
+                f"(frames before the validation part); adapting needs at least "
+                f"{cfg.train.batch_size} (the batch size)"
+            )
+        current = scene_frames(scene, split.train, label_dir)
+        pool = replay_pool(earlier, source_frames, cfg.replay)
+        dataset = SegmentationDataset(current + pool, cfg.augment, seed=cfg.train.seed)
+        plan = mixed_plan(len(current), len(pool), cfg.replay.mix, cfg.train.seed, k)
+        before = score(model, val_sets[scene.name], device)
+        target = checkpoint_path(root, k, scene.name)
+        run_record = {
+            "adapt": to_dict(cfg),
+            "position": k,
+            "scene": str(scene.root.resolve()),
+            "labels": str(label_dir.resolve()),
+            "init": str(weights.resolve()),
+            "replay_frames": len(pool),
+        }
+        result = fit(
+            model, dataset, cfg.train, ckpt.backbone, target, plan=plan, run_config=run_record
+        )
+        step = {
+            "scene": scene.name,
+            "position": k,
+            "labels": str(label_dir),
+            "train_frames": len(current),
+            "replay_frames": len(pool),
+            "val_frames": len(split.val),
+            "label_miou": score_labels(current),
+            "before": before,
+            "after": score(model, val_sets[scene.name], device),
+            "loss": [h["loss"] for h in result.history],
+            "train_seconds": sum(h["train_seconds"] for h in result.history),
+            "seconds": time.perf_counter() - start,
+            "checkpoint": str(target.relative_to(root)),
+        }
+        record["steps"].append(step)
+        record["summary"] = summarize(record)
+        write_json(root / METRICS_FILE, record)
+        if on_scene is not None:
+            on_scene(step)
+        earlier.append(current)
+        weights = target
+    record["final"] = {
+        "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
+        "source_val": score(model, source_val_frames, device),
+    }
+    record["summary"] = summarize(record)
+    write_json(root / METRICS_FILE, record)
+    return record

@@ -1,0 +1,91 @@
+"""``mapsam adapt SCENES... --checkpoint CKPT --labels refined|pseudo --out RUN``.
+
+Fine-tunes the network on each scene in turn with replay (see mapsam.adaptation.sequence);
+writes RUN/adapt.json (before/after per scene, forgetting), RUN/adapt.png and RUN/adapt.md, and a
+checkpoint per scene under RUN/checkpoints/. Re-running the same command resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.adaptation.config import AdaptConfig
+    from mapsam.config import add_arguments
+
+    p = sub.add_parser(
+        "adapt",
+        help="fine-tune DeepLabV3 scene after scene on its own refined/pseudo labels, with replay",
+    )
+    p.add_argument("scenes", nargs="+", help="scene folders, in the order they are visited")
+    p.add_argument("--checkpoint", required=True, help="the source model to start from")
+    p.add_argument("--out", required=True, help="adaptation run folder (re-runs resume it)")
+    p.add_argument(
+        "--source-scenes",
+        nargs="*",
+        default=None,
+        help="source training scenes for replay (default: those the checkpoint's record names, "
+        "when they exist here)",
+    )
+    p.add_argument(
+        "--source-val",
+        nargs="*",
+        default=None,
+        help="source validation scenes, scored for forgetting (default: from the record)",
+    )
+    add_arguments(p, AdaptConfig)
+    p.set_defaults(run=run)
+
+
+def _from_record(given: list[str] | None, record: dict, key: str, what: str) -> list[str]:
+    """The flag's scenes, else the checkpoint record's that exist on this machine."""
+    if given is not None:
+        return given
+    named = record.get(key, [])
+    found = [p for p in named if Path(p).is_dir()]
+    if len(found) < len(named):
+        print(f"notice: {len(named) - len(found)} of the checkpoint's {what} scenes are not here")
+    return found
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapsam.adaptation.config import AdaptConfig
+    from mapsam.adaptation.sequence import FIGURE_FILE, METRICS_FILE, adapt_sequence
+    from mapsam.config import from_args
+    from mapsam.io import write_bytes, write_text
+    from mapsam.report.adaptation import adaptation_figure, adaptation_table
+    from mapsam.segmentation.checkpoint import read_file
+
+    cfg = from_args(AdaptConfig, args)
+    saved = read_file(args.checkpoint)
+    record = saved.get("config", {}) if isinstance(saved, dict) else {}
+    source_train = _from_record(args.source_scenes, record, "scenes", "source training")
+    source_val = _from_record(args.source_val, record, "val_scenes", "source validation")
+
+    def report(step: dict) -> None:
+        before, after = step["before"], step["after"]
+        scores = f"val mIoU {before:.1f} -> {after:.1f}" if after is not None else "no GT"
+        print(
+            f"{step['scene']}: {step['train_frames']} frames + {step['replay_frames']} replay, "
+            f"{scores}, trained {step['train_seconds']:.0f} s",
+            flush=True,
+        )
+
+    out = Path(args.out)
+    result = adapt_sequence(
+        args.scenes, args.checkpoint, out, cfg, source_train, source_val, on_scene=report
+    )
+    runs = {cfg.labels: result}
+    write_bytes(out / FIGURE_FILE, adaptation_figure(runs))
+    write_text(out / "adapt.md", adaptation_table(runs) + f"\n![adaptation]({FIGURE_FILE})\n")
+    s = result["summary"]
+    print(
+        f"mean val mIoU: source model {s['mean_source_model']:.1f}, after adapting "
+        f"{s['mean_after']:.1f}, after the sequence {s['mean_final']:.1f}"
+        if s.get("mean_after") is not None
+        else "no scene has GT validation frames: nothing scored"
+    )
+    print(f"run folder: {out} ({METRICS_FILE}, {FIGURE_FILE}, adapt.md, checkpoints/)")
+    return 0

@@ -1,0 +1,44 @@
+"""``mapsam adapt-report RUN... --out DIR``: compare adaptation runs in one table and figure.
+
+Each run is a ``mapsam adapt`` folder; the unadapted source model (from the first run's record)
+appears as "no adaptation". Writes DIR/adaptation.md and DIR/adaptation.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("adapt-report", help="table and figure comparing `mapsam adapt` runs")
+    p.add_argument("runs", nargs="+", help="adaptation run folders")
+    p.add_argument("--names", nargs="*", default=None, help="a label per run (default: folder)")
+    p.add_argument("--out", required=True, help="folder for adaptation.md and adaptation.png")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mapsam.adaptation.sequence import METRICS_FILE
+    from mapsam.errors import InputError
+    from mapsam.io import read_json, write_bytes, write_text
+    from mapsam.report.adaptation import adaptation_figure, adaptation_table
+
+    names = args.names or [Path(r).name for r in args.runs]
+    if len(names) != len(args.runs):
+        raise InputError(f"{len(names)} names for {len(args.runs)} runs")
+    runs = {
+        n: read_json(Path(r) / METRICS_FILE, "adaptation metrics")
+        for n, r in zip(names, args.runs, strict=True)
+    }
+    scenes = {tuple(rec["scenes"]) for rec in runs.values()}
+    if len(scenes) > 1:
+        raise InputError("the runs adapted on different scene sequences; compare like with like")
+    out = Path(args.out)
+    table = adaptation_table(runs)
+    write_bytes(out / "adaptation.png", adaptation_figure(runs))
+    write_text(out / "adaptation.md", table + "\n![adaptation](adaptation.png)\n")
+    print(table)
+    print(f"wrote {out / 'adaptation.md'} and {out / 'adaptation.png'}")
+    return 0

@@ -1,0 +1,96 @@
+"""``mapsam online SOURCE --checkpoint CKPT --out DIR``: the streaming loop over a scene or bag.
+
+Frames are pushed one at a time into :class:`mapsam.adaptation.online.OnlineLoop`; a live status
+line shows frames in, map size, training rounds, the last loss and the live model's mIoU where
+GT exists. DIR receives the adapted model (model.pt), the map (map.npz, mesh.ply) and
+online.json (config, final counters, status after every training round).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.adaptation.config import OnlineRunConfig
+    from mapsam.camera import parse_size
+    from mapsam.config import add_arguments
+    from mapsam.data.rosbag.options import BagSync, BagTopics
+
+    p = sub.add_parser(
+        "online",
+        help="stream a scene folder or ROS bag: segment, map, refine keyframes, train meanwhile",
+    )
+    p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
+    p.add_argument("--checkpoint", required=True, help="the model to start from")
+    p.add_argument("--out", required=True, help="folder for model.pt, map and online.json")
+    p.add_argument(
+        "--size", type=parse_size, default=(320, 240), help="working resolution (default 320x240)"
+    )
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    add_arguments(p, OnlineRunConfig, skip=("epochs", "workers"))
+    add_arguments(p, BagTopics)
+    add_arguments(p, BagSync)
+    p.set_defaults(run=run)
+
+
+def open_source(path: str, size, args: argparse.Namespace):
+    """A Scene when ``path`` is a scene folder, else a BagSource (frames, one at a time)."""
+    from mapsam.config import from_args
+    from mapsam.data.rosbag import BagSource, BagSync, BagTopics
+    from mapsam.data.scannet import COLOR_DIR, Scene
+
+    if (Path(path) / COLOR_DIR).is_dir():
+        return Scene(path, size=size)
+    return BagSource(path, from_args(BagTopics, args), size, from_args(BagSync, args))
+
+
+def run(args: argparse.Namespace) -> int:
+    import itertools
+
+    from mapsam.adaptation.config import OnlineRunConfig
+    from mapsam.adaptation.online import OnlineLoop
+    from mapsam.config import from_args, to_dict
+    from mapsam.device import pick_device, seed_everything
+    from mapsam.io import write_json
+    from mapsam.progress import progress
+    from mapsam.refinement.backends import build_segmenter
+    from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
+
+    run_cfg = from_args(OnlineRunConfig, args)
+    cfg = run_cfg.online
+    source = open_source(args.source, args.size, args)
+    device = pick_device(cfg.train.device)
+    seed_everything(cfg.train.seed)
+    ckpt = load_checkpoint(args.checkpoint, device=device)
+    sam = build_segmenter(run_cfg.sam) if cfg.labels == "refined" else None
+    loop = OnlineLoop(ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device)
+    out = Path(args.out)
+    rounds: list[dict] = []
+    frames = itertools.islice(source, args.max_frames)
+    total = min(len(source), args.max_frames or len(source))
+    for frame in progress(frames, "online", total=total, status=loop.status.line):
+        done = loop.status.rounds_done
+        loop.push(frame)
+        if loop.status.rounds_done > done:
+            rounds.append(loop.status.to_dict())
+    status = loop.close()
+    save_checkpoint(out / "model.pt", loop.model, ckpt.backbone, to_dict(run_cfg), status.to_dict())
+    loop.map.save(out / "map.npz")
+    loop.map.to_mesh().write_ply(out / "mesh.ply")
+    record = {
+        "source": str(Path(args.source).resolve()),
+        "checkpoint": str(Path(args.checkpoint).resolve()),
+        "config": to_dict(run_cfg),
+        "status": status.to_dict(),
+        "rounds": rounds,
+    }
+    write_json(out / "online.json", record)
+    print(status.line())
+    print(
+        f"{status.frames_while_training} of {status.frames_in} frames came in while a round "
+        f"was training; {status.model_swaps} model swaps"
+    )
+    print(f"out: {out} (model.pt, map.npz, mesh.ply, online.json)")
+    return 0

@@ -1,0 +1,247 @@
+"""Continual adaptation: the replay pool, a short sequence that resumes, and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import write_coloured_scene
+from mapsam.adaptation.config import AdaptConfig, ReplayConfig
+from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
+from mapsam.adaptation.sequence import METRICS_FILE, adapt_sequence, checkpoint_path
+from mapsam.cli import main
+from mapsam.data import Scene
+from mapsam.data.label_folder import write_labels
+from mapsam.errors import InputError
+from mapsam.io import write_json
+from mapsam.pipeline.layout import SceneRun
+from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
+from mapsam.segmentation.config import TrainConfig
+from mapsam.segmentation.model import build_model
+
+SIZE = (64, 48)
+
+
+# -- replay -----------------------------------------------------------------------------------
+
+
+def test_spread_takes_evenly_spaced_items():
+    assert spread(list(range(10)), 3) == [0, 4, 9]
+    assert spread([1, 2], 5) == [1, 2]
+    assert spread([1, 2], 0) == []
+
+
+def test_replay_pool_splits_the_buffer_over_earlier_scenes():
+    earlier = [
+        [("a", i) for i in range(50)],
+        [("b", i) for i in range(50)],
+        [("c", i) for i in range(5)],
+    ]
+    source = [("s", i) for i in range(40)]
+    pool = replay_pool(earlier, source, ReplayConfig(replay=20, source_fraction=0.1))
+    names = [p[0] for p in pool]
+    assert names.count("a") == 7 and names.count("b") == 7 and names.count("c") == 5
+    assert names.count("s") == 4
+    assert replay_pool([], source, ReplayConfig(source_fraction=0)) == []
+
+
+def test_mixed_plan_is_one_to_one_seeded_and_new_each_epoch():
+    plan = mixed_plan(6, 20, 1.0, seed=3, position=1)
+    order = plan(0)
+    assert len(order) == 12
+    assert sorted(i for i in order if i < 6) == list(range(6))
+    assert all(order[k] < 6 <= order[k + 1] for k in range(0, 12, 2)), "current, replay, ..."
+    assert len({i for i in order if i >= 6}) == 6, "no replay frame twice while the pool lasts"
+    assert plan(0) == mixed_plan(6, 20, 1.0, seed=3, position=1)(0)
+    assert plan(1) != order
+    assert mixed_plan(6, 0, 1.0, 0, 0)(0) == sorted(mixed_plan(6, 0, 1.0, 0, 0)(0), key=lambda i: 0)
+    assert len(mixed_plan(6, 0, 1.0, 0, 0)(0)) == 6, "an empty pool leaves the scene alone"
+    assert len(mixed_plan(4, 2, 1.0, 0, 0)(0)) == 8, "a small pool is drawn again"
+
+
+# -- a short sequence -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    """Two target scenes with label folders as a finished `mapsam run` leaves them, a source
+    scene and a small model."""
+    root = tmp_path_factory.mktemp("adapt")
+    scenes = [write_coloured_scene(root / f"target_{k}", frames=10, seed=10 + k) for k in range(2)]
+    source = write_coloured_scene(root / "source", frames=10, seed=1)
+    labels_run = root / "labels_run"
+    rng = np.random.default_rng(0)
+    for d in scenes:
+        scene = Scene(d, size=SIZE)
+        out = SceneRun(labels_run, scene.name)
+        for name in ("pseudo", "refined"):
+            folder = out.root / name
+            for i in scene.frame_ids:
+                noisy = scene.read_gt(i).copy()
+                noisy[rng.random(noisy.shape) < (0.3 if name == "pseudo" else 0.1)] = 0
+                write_labels(folder, i, noisy)
+        write_json(
+            out.metrics,
+            {"dirs": {"pseudo": f"{scene.name}/pseudo", "refined": f"{scene.name}/refined"}},
+        )
+    torch.manual_seed(0)
+    ckpt = root / "source.pt"
+    save_checkpoint(ckpt, build_model("mobilenet_v3_large", pretrained=False), "mobilenet_v3_large")
+    return scenes, source, labels_run, ckpt
+
+
+def config(labels_run: Path, **replay) -> AdaptConfig:
+    return AdaptConfig(
+        labels="refined",
+        labels_from=labels_run,
+        size=SIZE,
+        train=TrainConfig(epochs=2, batch_size=2, lr=1e-3, device="cpu"),
+        replay=ReplayConfig(replay=4, source_fraction=0.5, **replay),
+    )
+
+
+def test_sequence_scores_before_after_and_forgetting(inputs, tmp_path):
+    scenes, source, labels_run, ckpt = inputs
+    rec = adapt_sequence(scenes, ckpt, tmp_path / "run", config(labels_run), [source], [source])
+    assert [s["scene"] for s in rec["steps"]] == ["target_0", "target_1"]
+    first, second = rec["steps"]
+    # Frames before the validation part train (10 valid frames: 8 train, 2 validate).
+    assert first["train_frames"] == 8 and first["val_frames"] == 2
+    assert first["replay_frames"] == 5, "no earlier scene yet: half the source's 10 frames"
+    assert second["replay_frames"] == 4 + 5
+    assert first["before"] == rec["baseline"]["scenes"]["target_0"]
+    assert first["after"] != first["before"], "training changed the model"
+    assert 0 < first["label_miou"] <= 100
+    assert set(rec["final"]["scenes"]) == {"target_0", "target_1"}
+    assert rec["final"]["source_val"] is not None
+    s = rec["summary"]
+    assert s["mean_gain"] == pytest.approx(
+        np.mean([st["after"] - st["before"] for st in rec["steps"]])
+    )
+    assert s["forgetting"] == pytest.approx(first["after"] - rec["final"]["scenes"]["target_0"])
+    saved = json.loads((tmp_path / "run" / METRICS_FILE).read_text())
+    assert saved["final"] == rec["final"]
+    for k, d in enumerate(scenes):
+        assert checkpoint_path(tmp_path / "run", k, Path(d).name).is_file()
+
+
+def test_killed_sequence_resumes_to_the_same_weights(inputs, tmp_path):
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run)
+    straight = adapt_sequence(scenes, ckpt, tmp_path / "a", cfg, [source], [source])
+
+    calls = {"n": 0}
+
+    def stop_after_first(step):
+        calls["n"] += 1
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        adapt_sequence(scenes, ckpt, tmp_path / "b", cfg, [source], [source], stop_after_first)
+    assert not checkpoint_path(tmp_path / "b", 1, "target_1").exists()
+    resumed = adapt_sequence(scenes, ckpt, tmp_path / "b", cfg, [source], [source])
+    assert resumed["final"] == straight["final"]
+    a = load_checkpoint(checkpoint_path(tmp_path / "a", 1, "target_1")).model.state_dict()
+    b = load_checkpoint(checkpoint_path(tmp_path / "b", 1, "target_1")).model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # Finished: a third call trains nothing and reports the same.
+    again = adapt_sequence(scenes, ckpt, tmp_path / "b", cfg, [source], [source])
+    assert again["final"] == straight["final"]
+    assert all(
+        st["train_seconds"] == s2["train_seconds"]
+        for st, s2 in zip(again["steps"], resumed["steps"], strict=True)
+    )
+
+
+def test_replay_off_and_pseudo_labels_are_other_runs(inputs, tmp_path):
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run, mix=0.0)
+    cfg.labels = "pseudo"
+    rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "run", cfg, [source], [source])
+    assert rec["steps"][0]["labels"].endswith("pseudo")
+    assert rec["config"]["replay"]["mix"] == 0.0
+
+
+def test_bad_input_is_a_clear_error(inputs, tmp_path):
+    scenes, _, labels_run, ckpt = inputs
+    few = write_coloured_scene(tmp_path / "target_few", frames=3)
+    run = SceneRun(labels_run, "target_few")
+    for i in range(3):
+        write_labels(run.root / "refined", i, Scene(few, size=SIZE).read_gt(i))
+    write_json(run.metrics, {"dirs": {"refined": "target_few/refined"}})
+    with pytest.raises(InputError, match="target_few: 2 labelled training frames"):
+        cfg = config(labels_run)
+        cfg.train.batch_size = 4
+        adapt_sequence([few], ckpt, tmp_path / "run", cfg)
+    with pytest.raises(InputError, match="target_0's pipeline metrics not found"):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "run2", config(tmp_path / "nowhere"))
+    with pytest.raises(InputError, match="checkpoint file not found"):
+        adapt_sequence(scenes[:1], tmp_path / "none.pt", tmp_path / "run3", config(labels_run))
+
+
+def test_cli_adapt_and_report(inputs, tmp_path, capsys):
+    scenes, source, labels_run, ckpt = inputs
+    args = [
+        "adapt", *map(str, scenes), "--checkpoint", str(ckpt), "--out", str(tmp_path / "run"),
+        "--labels-from", str(labels_run), "--size", "64x48", "--epochs", "1", "--batch-size", "2",
+        "--device", "cpu", "--replay", "4",
+        "--source-scenes", str(source), "--source-val", str(source),
+    ]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "target_0: 8 frames + 1 replay, val mIoU" in out and "mean val mIoU" in out
+    assert (tmp_path / "run" / "adapt.png").read_bytes()[:4] == b"\x89PNG"
+    record = json.loads((tmp_path / "run" / METRICS_FILE).read_text())
+    assert record["config"]["train"]["lr"] == 1e-5, "the published fine-tuning rate by default"
+    assert (
+        main(
+            [
+                "adapt-report",
+                str(tmp_path / "run"),
+                str(tmp_path / "run"),
+                "--names",
+                "a",
+                "b",
+                "--out",
+                str(tmp_path / "rep"),
+            ]
+        )
+        == 0
+    )
+    table = (tmp_path / "rep" / "adaptation.md").read_text()
+    assert "| a |" in table and "| b |" in table
+
+
+@pytest.mark.slow
+def test_without_labels_from_each_scene_is_labelled_by_the_pipeline(inputs, tmp_path):
+    """The continual default: the pipeline labels each scene with the model adapted so far."""
+    from mapsam.config import to_dict
+    from mapsam.data.synthetic import generate_scene
+    from mapsam.pipeline.config import RunConfig
+
+    _, _, _, ckpt = inputs
+    size = (80, 60)
+    scenes = [
+        generate_scene(tmp_path / f"target-A_{k}", "target-A", frames=10, seed=20 + k,
+                       color_size=size, show_progress=False)
+        for k in range(2)
+    ]  # fmt: skip
+    run_cfg = RunConfig()
+    run_cfg.frames.every = 2
+    run_cfg.map.voxel_size = 0.1
+    write_json(tmp_path / "pipeline.json", to_dict(run_cfg))
+    cfg = config(None)
+    cfg.size, cfg.pipeline_config = size, tmp_path / "pipeline.json"
+    rec = adapt_sequence(scenes, ckpt, tmp_path / "run", cfg)
+    first, second = rec["steps"]
+    assert Path(first["labels"]).parent == tmp_path / "run" / "labels" / "target-A_0"
+    assert Path(first["labels"]).name.startswith("refined_")
+    assert first["train_frames"] >= 2 and second["train_frames"] >= 2
+    # The second scene was segmented by the model adapted on the first, not the source model.
+    stage = json.loads((tmp_path / "run/labels/target-A_1/deeplab/stage.json").read_text())
+    seg0 = json.loads((tmp_path / "run/labels/target-A_0/deeplab/stage.json").read_text())
+    assert stage["params"]["checkpoint"] != seg0["params"]["checkpoint"]

@@ -1,0 +1,146 @@
+"""The online loop: a bag streamed end to end, intake never waiting for training, the CLI."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from bag_builder import scene_to_bag
+from mapsam.adaptation.config import OnlineConfig
+from mapsam.adaptation.online import OnlineLoop
+from mapsam.cli import main
+from mapsam.data import Scene
+from mapsam.data.rosbag import BagSource
+from mapsam.mapping import MapConfig
+from mapsam.segmentation.checkpoint import save_checkpoint
+from mapsam.segmentation.config import TrainConfig
+from mapsam.segmentation.model import build_model
+
+pytestmark = pytest.mark.slow
+SIZE = (80, 60)
+
+
+@pytest.fixture(scope="module")
+def stream(tmp_path_factory):
+    """A small generated target scene, the same frames as a ROS 2 bag, and a small model."""
+    from mapsam.data.synthetic import generate_scene
+
+    root = tmp_path_factory.mktemp("online")
+    scene = generate_scene(
+        root / "target-B_0000", "target-B", frames=16, seed=5, color_size=SIZE, show_progress=False
+    )
+    topics = scene_to_bag(Scene(scene, size=SIZE), root / "bag")
+    torch.manual_seed(0)
+    ckpt = root / "model.pt"
+    save_checkpoint(ckpt, build_model("mobilenet_v3_large", pretrained=False), "mobilenet_v3_large")
+    return scene, root / "bag", topics, ckpt
+
+
+def loop_config(**kw) -> OnlineConfig:
+    cfg = OnlineConfig(
+        integrate_every=2, keyframe_every=2, train_every=4, round_steps=2, min_keyframes=2,
+        labels="pseudo", train=TrainConfig(batch_size=2, lr=1e-4, device="cpu"),
+    )  # fmt: skip
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def test_bag_streams_through_without_waiting_for_training(stream):
+    _, bag, topics, _ = stream
+    source = BagSource(bag, topics, SIZE)
+    model = build_model("mobilenet_v3_large", pretrained=False)
+    loop = OnlineLoop(model, None, loop_config(), MapConfig(voxel_size=0.1), device="cpu")
+    # Hold the first training round until three more frames went in: if push waited for
+    # training, those frames could never arrive and the round would time out.
+    gate, held = threading.Event(), {"frames": 0}
+    real_round = loop.trainer.run_round
+
+    def gated_round(samples):
+        if loop.status.rounds_started == 1:
+            assert gate.wait(timeout=120), "intake stopped while a round was training"
+        return real_round(samples)
+
+    loop.trainer.run_round = gated_round
+    for frame in source:
+        labels = loop.push(frame)
+        assert labels.shape == (SIZE[1], SIZE[0])
+        if loop.training:
+            held["frames"] += 1
+            if held["frames"] >= 3:
+                gate.set()
+    status = loop.close()
+    assert status.frames_in == len(source) == 16
+    assert status.integrated == 8 and status.map_blocks > 0
+    assert status.keyframes >= 2
+    assert status.frames_while_training >= 3
+    assert status.rounds_started >= 1 and status.rounds_done == status.rounds_started
+    assert status.model_swaps == status.rounds_done
+    assert status.last_loss is not None and np.isfinite(status.last_loss)
+    assert status.scored_frames == 0 and status.miou is None, "a bag carries no GT"
+
+
+def test_swapped_weights_are_the_trained_ones_and_interleaved_is_repeatable(stream):
+    scene_dir, *_ = stream
+    frames = list(Scene(scene_dir, size=SIZE))[:9]
+
+    def run() -> OnlineLoop:
+        torch.manual_seed(0)
+        model = build_model("mobilenet_v3_large", pretrained=False)
+        cfg = loop_config(background=False, round_steps=1)
+        loop = OnlineLoop(model, None, cfg, MapConfig(voxel_size=0.1))
+        before = {k: v.clone() for k, v in model.state_dict().items()}
+        for f in frames:
+            loop.push(f)
+        loop.close()
+        assert loop.status.frames_while_training == 0, "interleaved rounds run inside push"
+        assert not torch.equal(
+            before["classifier.4.weight"], model.state_dict()["classifier.4.weight"]
+        )
+        return loop
+
+    a, b = run(), run()
+    assert a.status == b.status
+    for (k, x), y in zip(a.model.state_dict().items(), b.model.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    for (k, x), y in zip(
+        a.model.state_dict().items(), a.trainer.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(x, y), f"live model lacks the trained {k}"
+
+
+def test_cli_online_over_a_scene_with_refined_labels(stream, tmp_path, capsys):
+    scene_dir, _, _, ckpt = stream
+    args = [
+        "online", str(scene_dir), "--checkpoint", str(ckpt), "--out", str(tmp_path / "out"),
+        "--size", "80x60", "--voxel-size", "0.1", "--integrate-every", "2", "--keyframe-every", "4",
+        "--train-every", "8", "--round-steps", "1", "--min-keyframes", "2", "--batch-size", "2",
+        "--device", "cpu", "--max-frames", "12",
+    ]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "frames 12" in out and "model swaps" in out
+    record = json.loads((tmp_path / "out" / "online.json").read_text())
+    status = record["status"]
+    assert status["frames_in"] == 12 and status["keyframes"] == 3 and status["rounds_done"] >= 1
+    assert record["config"]["online"]["labels"] == "refined"
+    assert (tmp_path / "out" / "model.pt").is_file() and (tmp_path / "out" / "mesh.ply").is_file()
+
+
+def test_cli_online_over_a_bag(stream, tmp_path, capsys):
+    _, bag, topics, ckpt = stream
+    args = [
+        "online", str(bag), "--checkpoint", str(ckpt), "--out", str(tmp_path / "out"),
+        "--pose-topic", topics.pose_topic, "--size", "80x60", "--voxel-size", "0.1",
+        "--labels", "pseudo", "--train-every", "4", "--round-steps", "1", "--min-keyframes", "1",
+        "--keyframe-every", "2", "--batch-size", "2", "--device", "cpu", "--max-frames", "8",
+    ]  # fmt: skip
+    assert main(args) == 0
+    status = json.loads((tmp_path / "out" / "online.json").read_text())["status"]
+    assert status["frames_in"] == 8 and status["rounds_done"] >= 1 and status["miou"] is None
+    assert main([*args[:1], str(tmp_path / "missing.bag"), *args[2:]]) == 2
+    assert "missing.bag: bag not found" in capsys.readouterr().err
