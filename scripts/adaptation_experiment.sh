@@ -2,7 +2,8 @@
 # The continual-adaptation experiment of docs/adaptation.md: 6 synthetic target scenes in
 # sequence (target-A, B, C, A, B, C), labelled once by the source model through the pipeline
 # (every 3rd frame rendered and refined), then adapted on refined labels with replay, on
-# pseudo-labels with replay, and on refined labels without replay. Needs the source training
+# pseudo-labels with replay, on refined labels without replay, and with replay holding 30% of
+# the source set instead of 10%. Needs the source training
 # and validation scenes of models/README.md for replay and forgetting (SOURCE_TRAIN, SOURCE_VAL).
 # Re-running resumes every step.
 set -euo pipefail
@@ -27,5 +28,8 @@ common=(--checkpoint "$CKPT" --labels-from "$OUT/labels"
 "$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels pseudo --out "$OUT/pseudo"
 "$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --mix 0 --source-fraction 0 \
     --out "$OUT/refined_no_replay"
-"$MAPSAM" adapt-report "$OUT/refined" "$OUT/pseudo" "$OUT/refined_no_replay" \
-    --names "refined + replay" "pseudo + replay" "refined, no replay" --out "$OUT/report"
+"$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --source-fraction 0.3 \
+    --out "$OUT/refined_source30"
+"$MAPSAM" adapt-report "$OUT/refined" "$OUT/pseudo" "$OUT/refined_no_replay" "$OUT/refined_source30" \
+    --names "refined + replay" "pseudo + replay" "refined, no replay" "refined + replay, 30% source" \
+    --out "$OUT/report"

@@ -47,6 +47,7 @@ def test_replay_pool_splits_the_buffer_over_earlier_scenes():
     assert names.count("a") == 7 and names.count("b") == 7 and names.count("c") == 5
     assert names.count("s") == 4
     assert replay_pool([], source, ReplayConfig(source_fraction=0)) == []
+    assert replay_pool(earlier, source, ReplayConfig(mix=0)) == [], "replay off: no pool"
 
 
 def test_mixed_plan_is_one_to_one_seeded_and_new_each_epoch():
@@ -164,6 +165,7 @@ def test_replay_off_and_pseudo_labels_are_other_runs(inputs, tmp_path):
     rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "run", cfg, [source], [source])
     assert rec["steps"][0]["labels"].endswith("pseudo")
     assert rec["config"]["replay"]["mix"] == 0.0
+    assert rec["steps"][0]["replay_frames"] == 0
 
 
 def test_bad_input_is_a_clear_error(inputs, tmp_path):

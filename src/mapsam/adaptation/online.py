@@ -28,9 +28,8 @@ from mapsam.data.frame import Frame
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.mapping import MapConfig, SemanticMap
 from mapsam.refinement import RefineConfig, refine_image
-from mapsam.segmentation.dataset import IGNORE_INDEX, augment
+from mapsam.segmentation.dataset import IGNORE_INDEX, training_pair
 from mapsam.segmentation.inference import Segmenter
-from mapsam.segmentation.model import to_input
 from mapsam.segmentation.train import class_weights
 
 
@@ -99,15 +98,9 @@ class Trainer:
         batch = max(2, min(cfg.train.batch_size, len(samples)))
         for _ in range(cfg.round_steps):
             picks = rng.choice(len(samples), batch, replace=len(samples) < batch)
-            images, targets = [], []
-            for i in picks:
-                rgb, lab = samples[int(i)]
-                img, lab_t = augment(
-                    torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(lab), cfg.augment, rng
-                )
-                images.append(to_input(img.permute(1, 2, 0))[0])
-                targets.append(torch.from_numpy(nyu40.class_to_channel(lab_t.numpy())))
-            x, y = torch.stack(images).to(self.device), torch.stack(targets).to(self.device)
+            pairs = [training_pair(*samples[int(i)], cfg.augment, rng) for i in picks]
+            x = torch.stack([p[0] for p in pairs]).to(self.device)
+            y = torch.stack([p[1] for p in pairs]).to(self.device)
             if not (y != IGNORE_INDEX).any():
                 continue
             loss = F.cross_entropy(

@@ -32,8 +32,11 @@ def replay_pool(
     cfg: ReplayConfig,
 ) -> list[LabelledFrame]:
     """``cfg.replay`` frames split evenly over the earlier scenes (each scene's share spread
-    over its frames), then ``cfg.source_fraction`` of the source frames, spread the same way."""
+    over its frames), then ``cfg.source_fraction`` of the source frames, spread the same way;
+    empty when ``cfg.mix`` is 0 (no replay: the pool must not even weigh the loss's classes)."""
     pool: list[LabelledFrame] = []
+    if cfg.mix <= 0:
+        return pool
     if earlier and cfg.replay > 0:
         share = np.full(len(earlier), cfg.replay // len(earlier))
         share[: cfg.replay % len(earlier)] += 1

@@ -157,11 +157,17 @@ class SegmentationDataset(Dataset):
         return counts
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        rgb_np, labels_np = self.raw(index)
-        rgb = torch.from_numpy(rgb_np).permute(2, 0, 1)
-        labels = torch.from_numpy(labels_np)
-        if self.augmentation is not None:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
-            rgb, labels = augment(rgb, labels, self.augmentation, rng)
-        image = to_input(rgb.permute(1, 2, 0))[0]
-        return image, torch.from_numpy(nyu40.class_to_channel(labels.numpy()))
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        return training_pair(*self.raw(index), self.augmentation, rng)
+
+
+def training_pair(
+    rgb: np.ndarray, labels: np.ndarray, cfg: AugmentConfig | None, rng: np.random.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """RGB (H,W,3) uint8 and NYU40 labels -> (augmented) normalised image (3,H,W) and target
+    (H,W) int64 with -1 = ignore: what the loss takes."""
+    image, target = torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(labels)
+    if cfg is not None:
+        image, target = augment(image, target, cfg, rng)
+    channels = torch.from_numpy(nyu40.class_to_channel(target.numpy()))
+    return to_input(image.permute(1, 2, 0))[0], channels
