@@ -2,9 +2,10 @@
 # The continual-adaptation experiment of docs/adaptation.md: 6 synthetic target scenes in
 # sequence (target-A, B, C, A, B, C), labelled once by the source model through the pipeline
 # (every 3rd frame rendered and refined), then adapted on refined labels with replay, on
-# pseudo-labels with replay, on refined labels without replay, and with replay holding 30% of
-# the source set instead of 10%. Needs the source training
-# and validation scenes of models/README.md for replay and forgetting (SOURCE_TRAIN, SOURCE_VAL).
+# pseudo-labels with replay, on refined labels without replay, with replay holding 30% or 50%
+# of the source set instead of 10%, and with batch-norm statistics frozen. Needs the source
+# training and validation scenes of models/README.md for replay and forgetting (SOURCE_TRAIN,
+# SOURCE_VAL).
 # Re-running resumes every step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,6 +31,9 @@ common=(--checkpoint "$CKPT" --labels-from "$OUT/labels"
     --out "$OUT/refined_no_replay"
 "$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --source-fraction 0.3 \
     --out "$OUT/refined_source30"
-"$MAPSAM" adapt-report "$OUT/refined" "$OUT/pseudo" "$OUT/refined_no_replay" "$OUT/refined_source30" \
+"$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --source-fraction 0.5 \
+    --out "$OUT/refined_source50"
+"$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --freeze-bn --out "$OUT/refined_bn"
+"$MAPSAM" adapt-report "$OUT"/{refined,pseudo,refined_no_replay,refined_source30,refined_source50,refined_bn} \
     --names "refined + replay" "pseudo + replay" "refined, no replay" "refined + replay, 30% source" \
-    --out "$OUT/report"
+    "refined + replay, 50% source" "refined + replay, frozen BN" --out "$OUT/report"

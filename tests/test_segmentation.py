@@ -294,6 +294,20 @@ def test_training_lowers_the_loss(scene):
     assert result.validation is not None and result.history[-1]["val_miou"] > 30
 
 
+def test_freeze_bn_keeps_the_running_statistics(scene):
+    data = SegmentationDataset(scene_frames(scene)[:4], AugmentConfig(rotate_deg=0))
+    stats = {}
+    for freeze in (False, True):
+        torch.manual_seed(0)
+        model = build_model("mobilenet_v3_large", pretrained=False)
+        before = {k: v.clone() for k, v in model.state_dict().items() if "running_mean" in k}
+        cfg = TrainConfig(epochs=1, batch_size=2, device="cpu", freeze_bn=freeze)
+        fit(model, data, cfg, "mobilenet_v3_large")
+        after = model.state_dict()
+        stats[freeze] = sum(not torch.equal(v, after[k]) for k, v in before.items())
+    assert stats[False] > 0 and stats[True] == 0
+
+
 def test_resume_gives_the_same_weights(tmp_path, scene):
     cfg = TrainConfig(epochs=2, batch_size=4, lr=1e-3, device="cpu", seed=5)
     data = SegmentationDataset(scene_frames(scene), AugmentConfig(), seed=5)

@@ -30,7 +30,7 @@ from mapsam.mapping import MapConfig, SemanticMap
 from mapsam.refinement import RefineConfig, refine_image
 from mapsam.segmentation.dataset import IGNORE_INDEX, training_pair
 from mapsam.segmentation.inference import Segmenter
-from mapsam.segmentation.train import class_weights
+from mapsam.segmentation.train import class_weights, train_mode
 
 
 @dataclass
@@ -93,7 +93,7 @@ class Trainer:
                 np.bincount(lab.ravel(), minlength=nyu40.NUM_CLASSES + 1) for _, lab in samples
             )
             weights = class_weights(counts).to(self.device)
-        self.model.train()
+        train_mode(self.model, cfg.train)
         losses = []
         batch = max(2, min(cfg.train.batch_size, len(samples)))
         for _ in range(cfg.round_steps):

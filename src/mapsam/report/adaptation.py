@@ -79,7 +79,7 @@ def adaptation_figure(runs: Mapping[str, dict[str, Any]]) -> bytes:
         ax.set_title(title, fontsize=10)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("validation mIoU (%)")
-    axes[1].legend(fontsize=7)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
     data = figure_png(fig)
     plt.close(fig)
     return data

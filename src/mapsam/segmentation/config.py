@@ -47,6 +47,9 @@ class TrainConfig:
     loss: Literal["balanced", "plain"] = option(
         "balanced", "cross entropy weighted by 1 / ln(1.02 + class share), or unweighted"
     )
+    freeze_bn: bool = option(
+        False, "keep batch-norm statistics fixed (fine-tuning on few, small batches)"
+    )
     seed: int = option(0, "seed of initialisation, order and augmentation")
     device: str = option("auto", "auto, cpu, cuda or cuda:N")
     workers: int = option(0, "data loader processes (0 = in the training process)")

@@ -85,6 +85,16 @@ def _batches(indices: Sequence[int], batch_size: int) -> list[list[int]]:
     return [idx[i : i + batch_size] for i in range(0, len(idx) - batch_size + 1, batch_size)]
 
 
+def train_mode(model: nn.Module, cfg: TrainConfig) -> None:
+    """``model.train()``, with batch norm left in eval mode when ``cfg.freeze_bn``: batches of
+    4 frames from one room would otherwise pull the running statistics to that room."""
+    model.train()
+    if cfg.freeze_bn:
+        for m in model.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
+
+
 def _optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "sgd":
@@ -166,7 +176,7 @@ def fit(
         loader = DataLoader(
             train_set, batch_sampler=_batches(plan(epoch), cfg.batch_size), num_workers=cfg.workers
         )
-        model.train()
+        train_mode(model, cfg)
         losses = []
         desc = f"train epoch {epoch + 1}/{cfg.epochs}"
         for images, targets in progress(loader, desc, total=len(loader), unit="step"):
