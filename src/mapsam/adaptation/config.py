@@ -53,6 +53,9 @@ class AdaptConfig:
         None, "RUN/config.json of `mapsam run` giving map/refine settings when labelling here"
     )
     size: Size = option(DEFAULT_SIZE, "working resolution WIDTHxHEIGHT of training and scoring")
+    label_map: Path | None = option(
+        None, "ScanNet's scannetv2-labels.combined.tsv, for scenes whose GT holds raw ScanNet ids"
+    )
     train: TrainConfig = field(default_factory=_adapt_train)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)

@@ -104,7 +104,7 @@ class SceneLabeller:
         self.root = root / LABELS_DIR
         record = read_json(cfg.pipeline_config, "pipeline config") if cfg.pipeline_config else {}
         self.run_cfg = from_args(RunConfig, record)
-        self.run_cfg.frames.size = cfg.size
+        self.run_cfg.frames.size, self.run_cfg.frames.label_map = cfg.size, cfg.label_map
         self.labels = cfg.labels
         self.device = device
         self._sam = None
@@ -169,15 +169,17 @@ def adapt_sequence(
     root = Path(out)
     if len(scene_dirs) == 0:
         raise InputError("no scenes to adapt on")
-    scenes = [Scene(d, size=cfg.size) for d in scene_dirs]
+
+    def read(d: str | Path) -> Scene:
+        return Scene(d, size=cfg.size, label_map=cfg.label_map)
+
+    scenes = [read(d) for d in scene_dirs]
     names = [s.name for s in scenes]
     if len(set(names)) != len(names):
         raise InputError(f"scene folder names must be unique, got {names}")
-    sources = [Scene(d, size=cfg.size) for d in source_train]
+    sources = [read(d) for d in source_train]
     source_frames = [f for s in sources for f in scene_frames(s, select_frames(s).valid)]
-    source_val_frames = [
-        f for s in (Scene(d, size=cfg.size) for d in source_val) for f in scene_frames(s)
-    ]
+    source_val_frames = [f for s in (read(d) for d in source_val) for f in scene_frames(s)]
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(checkpoint, device=device)
