@@ -3,10 +3,9 @@
 # sequence (target-A, B, C, A, B, C), labelled once by the source model through the pipeline
 # (every 3rd frame rendered and refined), then adapted on refined labels with replay, on
 # pseudo-labels with replay, on refined labels without replay, with replay holding 30% or 50%
-# of the source set instead of 10%, and with batch-norm statistics frozen. Needs the source
-# training and validation scenes of models/README.md for replay and forgetting (SOURCE_TRAIN,
-# SOURCE_VAL).
-# Re-running resumes every step.
+# of the source set instead of 10%, and with batch-norm statistics frozen (lr 1e-5 and 1e-4).
+# Needs the source training and validation scenes of models/README.md for replay and forgetting
+# (SOURCE_TRAIN, SOURCE_VAL). Re-running resumes every step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/adapt}
@@ -34,6 +33,10 @@ common=(--checkpoint "$CKPT" --labels-from "$OUT/labels"
 "$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --source-fraction 0.5 \
     --out "$OUT/refined_source50"
 "$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --freeze-bn --out "$OUT/refined_bn"
-"$MAPSAM" adapt-report "$OUT"/{refined,pseudo,refined_no_replay,refined_source30,refined_source50,refined_bn} \
-    --names "refined + replay" "pseudo + replay" "refined, no replay" "refined + replay, 30% source" \
-    "refined + replay, 50% source" "refined + replay, frozen BN" --out "$OUT/report"
+"$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" --labels refined --freeze-bn --lr 1e-4 \
+    --out "$OUT/refined_bn_lr4"
+RUNS=(refined pseudo refined_no_replay refined_source30 refined_source50 refined_bn refined_bn_lr4)
+"$MAPSAM" adapt-report "${RUNS[@]/#/$OUT/}" \
+    --names "refined + replay" "pseudo + replay" "refined, no replay" \
+    "refined + replay, 30% source" "refined + replay, 50% source" "refined + replay, frozen BN" \
+    "refined + replay, frozen BN, lr 1e-4" --out "$OUT/report"
