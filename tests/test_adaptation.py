@@ -181,6 +181,8 @@ def test_bad_input_is_a_clear_error(inputs, tmp_path):
         adapt_sequence([few], ckpt, tmp_path / "run", cfg)
     with pytest.raises(InputError, match="target_0's pipeline metrics not found"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run2", config(tmp_path / "nowhere"))
+    with pytest.raises(InputError, match="need replay >= 0"):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "run4", config(labels_run, mix=-1.0))
     with pytest.raises(InputError, match="checkpoint file not found"):
         adapt_sequence(scenes[:1], tmp_path / "none.pt", tmp_path / "run3", config(labels_run))
 

@@ -144,3 +144,11 @@ def test_cli_online_over_a_bag(stream, tmp_path, capsys):
     assert status["frames_in"] == 8 and status["rounds_done"] >= 1 and status["miou"] is None
     assert main([*args[:1], str(tmp_path / "missing.bag"), *args[2:]]) == 2
     assert "missing.bag: bag not found" in capsys.readouterr().err
+
+
+def test_bad_periods_are_clear_errors():
+    from mapsam.errors import InputError
+
+    model = build_model("mobilenet_v3_large", pretrained=False)
+    with pytest.raises(InputError, match="keyframe_every 0: must be >= 1"):
+        OnlineLoop(model, None, loop_config(keyframe_every=0))

@@ -14,6 +14,7 @@ from typing import Literal
 from mapsam.camera import Size
 from mapsam.config import option
 from mapsam.data.scannet import DEFAULT_SIZE
+from mapsam.errors import InputError
 from mapsam.mapping.config import MapConfig
 from mapsam.refinement.backends import SegmenterConfig
 from mapsam.refinement.config import RefineConfig
@@ -37,6 +38,14 @@ class ReplayConfig:
     mix: float = option(
         1.0, "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay)"
     )
+
+    def validate(self) -> ReplayConfig:
+        if self.replay < 0 or self.mix < 0 or not 0 <= self.source_fraction <= 1:
+            raise InputError(
+                f"replay {self.replay}, mix {self.mix}, source fraction {self.source_fraction}: "
+                "need replay >= 0, mix >= 0 and a source fraction in [0, 1]"
+            )
+        return self
 
 
 @dataclass
@@ -78,6 +87,20 @@ class OnlineConfig:
     eval_every: int = option(10, "score the live model on every k-th frame that has GT")
     train: TrainConfig = field(default_factory=_adapt_train)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def validate(self) -> OnlineConfig:
+        periods = {
+            "integrate_every": self.integrate_every,
+            "keyframe_every": self.keyframe_every,
+            "train_every": self.train_every,
+            "round_steps": self.round_steps,
+            "buffer": self.buffer,
+            "eval_every": self.eval_every,
+        }
+        bad = [f"{k} {v}" for k, v in periods.items() if v < 1]
+        if bad:
+            raise InputError(f"{', '.join(bad)}: must be >= 1")
+        return self
 
 
 @dataclass

@@ -126,7 +126,7 @@ class OnlineLoop:
         refine_cfg: RefineConfig | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
-        self.cfg = cfg or OnlineConfig()
+        self.cfg = (cfg or OnlineConfig()).validate()
         self.device = torch.device(device)
         self.segmenter = Segmenter(model, self.device, batch_size=1)
         self.sam = sam

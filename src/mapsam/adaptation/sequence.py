@@ -167,6 +167,7 @@ def adapt_sequence(
 ) -> dict[str, Any]:
     """Adapt ``checkpoint`` on ``scene_dirs`` in order; writes ``OUT/adapt.json`` (see module)."""
     root = Path(out)
+    cfg.replay.validate()
     if len(scene_dirs) == 0:
         raise InputError("no scenes to adapt on")
 
