@@ -59,8 +59,7 @@ def test_mixed_plan_is_one_to_one_seeded_and_new_each_epoch():
     assert len({i for i in order if i >= 6}) == 6, "no replay frame twice while the pool lasts"
     assert plan(0) == mixed_plan(6, 20, 1.0, seed=3, position=1)(0)
     assert plan(1) != order
-    assert mixed_plan(6, 0, 1.0, 0, 0)(0) == sorted(mixed_plan(6, 0, 1.0, 0, 0)(0), key=lambda i: 0)
-    assert len(mixed_plan(6, 0, 1.0, 0, 0)(0)) == 6, "an empty pool leaves the scene alone"
+    assert sorted(mixed_plan(6, 0, 1.0, 0, 0)(0)) == list(range(6)), "an empty pool: scene only"
     assert len(mixed_plan(4, 2, 1.0, 0, 0)(0)) == 8, "a small pool is drawn again"
 
 
@@ -166,6 +165,20 @@ def test_replay_off_and_pseudo_labels_are_other_runs(inputs, tmp_path):
     assert rec["steps"][0]["labels"].endswith("pseudo")
     assert rec["config"]["replay"]["mix"] == 0.0
     assert rec["steps"][0]["replay_frames"] == 0
+
+
+def test_source_scenes_default_to_the_checkpoints_record(inputs, tmp_path, capsys):
+    scenes, source, labels_run, _ = inputs
+    ckpt = tmp_path / "recorded.pt"
+    record = {"scenes": [str(source)], "val_scenes": [str(source), str(tmp_path / "gone")]}
+    model = build_model("mobilenet_v3_large", pretrained=False)
+    save_checkpoint(ckpt, model, "mobilenet_v3_large", record)
+    cfg = config(labels_run)
+    cfg.train.epochs = 1
+    rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "run", cfg, None, None)
+    assert rec["source_train"] == rec["source_val"] == [str(source.resolve())]
+    assert rec["steps"][0]["replay_frames"] == 5
+    assert "1 of the checkpoint's val_scenes are not on this machine" in capsys.readouterr().err
 
 
 def test_bad_input_is_a_clear_error(inputs, tmp_path):

@@ -56,15 +56,14 @@ def mixed_plan(n_current: int, n_pool: int, mix: float, seed: int, position: int
         rng = np.random.default_rng([seed, position, epoch, 2])
         current = rng.permutation(n_current)
         n_replay = round(n_current * per_frame)
-        draws = np.concatenate(
-            [rng.permutation(n_pool) for _ in range(-(-n_replay // n_pool))] if n_replay else [[]]
-        )[:n_replay].astype(int)
+        passes = -(-n_replay // n_pool) if n_replay else 0
+        draws = [int(d) for _ in range(passes) for d in rng.permutation(n_pool)][:n_replay]
         order: list[int] = []
         taken = 0
         for k, c in enumerate(current):
             order.append(int(c))
             due = round((k + 1) * per_frame)
-            order += [n_current + int(d) for d in draws[taken:due]]
+            order += [n_current + d for d in draws[taken:due]]
             taken = due
         return order
 

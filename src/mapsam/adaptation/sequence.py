@@ -13,6 +13,7 @@ it stopped and ends with the same weights.
 from __future__ import annotations
 
 import statistics
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -135,6 +136,21 @@ def _mean(values: Sequence[float | None]) -> float | None:
     return statistics.fmean(kept) if kept else None
 
 
+def recorded_scenes(given: Sequence[str | Path] | None, record: dict, key: str) -> list[Path]:
+    """The scenes given, else those the checkpoint's training record names that exist here
+    (``mapsam train-source`` records its training and validation scenes)."""
+    if given is not None:
+        return [Path(p) for p in given]
+    named = [Path(p) for p in record.get(key, [])]
+    found = [p for p in named if p.is_dir()]
+    if len(found) < len(named):
+        print(
+            f"notice: {len(named) - len(found)} of the checkpoint's {key} are not on this machine",
+            file=sys.stderr,
+        )
+    return found
+
+
 def summarize(record: dict[str, Any]) -> dict[str, Any]:
     """Mean before/after gain per scene, forgetting of earlier scenes, drop on source val."""
     steps = record["steps"]
@@ -161,11 +177,14 @@ def adapt_sequence(
     checkpoint: str | Path,
     out: str | Path,
     cfg: AdaptConfig,
-    source_train: Sequence[str | Path] = (),
-    source_val: Sequence[str | Path] = (),
+    source_train: Sequence[str | Path] | None = (),
+    source_val: Sequence[str | Path] | None = (),
     on_scene: Callable[[dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
-    """Adapt ``checkpoint`` on ``scene_dirs`` in order; writes ``OUT/adapt.json`` (see module)."""
+    """Adapt ``checkpoint`` on ``scene_dirs`` in order; writes ``OUT/adapt.json`` (see module).
+
+    ``source_train`` feeds replay and ``source_val`` scores forgetting; None takes the scenes the
+    checkpoint's record names."""
     root = Path(out)
     cfg.replay.validate()
     if len(scene_dirs) == 0:
@@ -178,13 +197,15 @@ def adapt_sequence(
     names = [s.name for s in scenes]
     if len(set(names)) != len(names):
         raise InputError(f"scene folder names must be unique, got {names}")
-    sources = [read(d) for d in source_train]
-    source_frames = [f for s in sources for f in scene_frames(s, select_frames(s).valid)]
-    source_val_frames = [f for s in (read(d) for d in source_val) for f in scene_frames(s)]
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(checkpoint, device=device)
     model = ckpt.model
+    source_train = recorded_scenes(source_train, ckpt.config, "scenes")
+    source_val = recorded_scenes(source_val, ckpt.config, "val_scenes")
+    sources = [read(d) for d in source_train]
+    source_frames = [f for s in sources for f in scene_frames(s, select_frames(s).valid)]
+    source_val_frames = [f for s in (read(d) for d in source_val) for f in scene_frames(s)]
     labeller = SceneLabeller(root, cfg, device) if cfg.labels_from is None else None
 
     val_sets = {s.name: scene_frames(s, select_frames(s).validation) for s in scenes}

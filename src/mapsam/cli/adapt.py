@@ -39,30 +39,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def _from_record(given: list[str] | None, record: dict, key: str, what: str) -> list[str]:
-    """The flag's scenes, else the checkpoint record's that exist on this machine."""
-    if given is not None:
-        return given
-    named = record.get(key, [])
-    found = [p for p in named if Path(p).is_dir()]
-    if len(found) < len(named):
-        print(f"notice: {len(named) - len(found)} of the checkpoint's {what} scenes are not here")
-    return found
-
-
 def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.config import AdaptConfig
     from mapsam.adaptation.sequence import FIGURE_FILE, METRICS_FILE, adapt_sequence
     from mapsam.config import from_args
     from mapsam.io import write_bytes, write_text
     from mapsam.report.adaptation import adaptation_figure, adaptation_table
-    from mapsam.segmentation.checkpoint import read_file
 
     cfg = from_args(AdaptConfig, args)
-    saved = read_file(args.checkpoint)
-    record = saved.get("config", {}) if isinstance(saved, dict) else {}
-    source_train = _from_record(args.source_scenes, record, "scenes", "source training")
-    source_val = _from_record(args.source_val, record, "val_scenes", "source validation")
 
     def report(step: dict) -> None:
         before, after = step["before"], step["after"]
@@ -75,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     result = adapt_sequence(
-        args.scenes, args.checkpoint, out, cfg, source_train, source_val, on_scene=report
+        args.scenes, args.checkpoint, out, cfg, args.source_scenes, args.source_val, report
     )
     runs = {cfg.labels: result}
     write_bytes(out / FIGURE_FILE, adaptation_figure(runs))
