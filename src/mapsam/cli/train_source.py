@@ -39,11 +39,16 @@ def run(args: argparse.Namespace) -> int:
     cfg = from_args(SourceConfig, args)
 
     def report(entry: dict) -> None:
-        val = entry.get("val_miou")
+        head = entry.get("stage") == "head"
+        epochs = cfg.head.head_epochs if head else cfg.train.epochs
+        scores = "".join(
+            f", {name} mIoU {entry[f'{name}_miou']:.1f}"
+            for name in ("train", "val")
+            if entry.get(f"{name}_miou") is not None
+        )
         print(
-            f"epoch {entry['epoch']}/{cfg.train.epochs}: loss {entry['loss']:.3f}"
-            + (f", val mIoU {val:.1f}" if val is not None else "")
-            + f" ({entry['seconds']:.0f} s)",
+            f"{'head ' if head else ''}epoch {entry['epoch']}/{epochs}: "
+            f"loss {entry['loss']:.3f}{scores} ({entry['seconds']:.0f} s)",
             flush=True,
         )
 

@@ -178,8 +178,14 @@ class Scene:
                 f"but this scene's {what} is {expected[0]}x{expected[1]}"
             )
 
+    def color_path(self, frame_id: int) -> Path:
+        return self._color_files.get(frame_id) or self.root / COLOR_DIR / f"{frame_id}.jpg"
+
+    def gt_path(self, frame_id: int) -> Path:
+        return self.root / LABEL_DIR / f"{frame_id}.png"
+
     def read_rgb(self, frame_id: int) -> np.ndarray:
-        path = self._color_files.get(frame_id) or self.root / COLOR_DIR / f"{frame_id}.jpg"
+        path = self.color_path(frame_id)
         rgb = read_rgb(path)
         self._check_size(rgb, self.color_size, path, "colour image")
         if self.working_size == self.color_size:
@@ -215,7 +221,7 @@ class Scene:
 
     def read_gt(self, frame_id: int) -> np.ndarray | None:
         """NYU40 GT at the working size, or None when the scene has no labels for this frame."""
-        path = self.root / LABEL_DIR / f"{frame_id}.png"
+        path = self.gt_path(frame_id)
         if not path.exists():
             return None
         raw = read_single_channel(path, (np.uint8, np.uint16), "label image")

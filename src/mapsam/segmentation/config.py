@@ -44,6 +44,7 @@ class TrainConfig:
     optimizer: Literal["adam", "sgd"] = option("adam", "optimizer (sgd: momentum 0.9)")
     weight_decay: float = option(1e-4, "weight decay")
     poly_power: float = option(0.9, "poly schedule: lr * (1 - step / steps) ** power")
+    warmup_steps: int = option(0, "steps of linear learning-rate warm-up before the poly decay")
     loss: Literal["balanced", "plain"] = option(
         "balanced", "cross entropy weighted by 1 / ln(1.02 + class share), or unweighted"
     )
@@ -60,6 +61,23 @@ RUNTIME_FIELDS = ("device", "workers")
 
 
 @dataclass
+class HeadStageConfig:
+    """The cached-features stage before source training: the ImageNet encoder frozen and run
+    once per frame (and its flip), the DeepLab head trained many epochs on its stored output;
+    the whole network is then fine-tuned for ``epochs`` with the ``train`` settings."""
+
+    cache_features: bool = option(False, "train the head on cached frozen-encoder features first")
+    cache_dir: str | None = option(
+        None, "feature cache folder (default: CKPT's name + .features beside it)"
+    )
+    cache_variants: int = option(2, "cached variants per frame: 1 = the frame, 2 = and its flip")
+    head_epochs: int = option(20, "epochs of the head on cached features")
+    head_lr: float = option(1e-3, "peak learning rate of the head stage")
+    head_batch_size: int = option(16, "frames per step of the head stage")
+    head_warmup_steps: int = option(100, "warm-up steps of the head stage")
+
+
+@dataclass
 class SourceConfig:
     """Source training: which model, at which size, on which frames, and how it is trained."""
 
@@ -68,5 +86,9 @@ class SourceConfig:
     every: int = option(1, "take every k-th frame of each scene")
     pretrained: bool = option(True, "start from the embedded ImageNet weights (efficientnet)")
     half: bool = option(False, "store the final weights as float16 (half the file size)")
+    train_eval: int = option(
+        0, "also score this many training frames (spread evenly) every epoch (0 = off)"
+    )
+    head: HeadStageConfig = dataclasses.field(default_factory=HeadStageConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)

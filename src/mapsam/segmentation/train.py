@@ -11,6 +11,7 @@ the history are written beside it as JSON. :func:`train_source` is ``mapsam trai
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -29,7 +30,8 @@ from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames
 from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
-from mapsam.io import write_json
+from mapsam.evaluation import ConfusionMatrix
+from mapsam.io import read_json, write_json
 from mapsam.progress import progress
 from mapsam.segmentation.checkpoint import load_weights, read_file, save_checkpoint
 from mapsam.segmentation.config import RUNTIME_FIELDS, SourceConfig, TrainConfig
@@ -39,11 +41,20 @@ from mapsam.segmentation.dataset import (
     SegmentationDataset,
     scene_frames,
 )
+from mapsam.segmentation.feature_cache import (
+    FeatureDataset,
+    build_feature_cache,
+    evaluate_cached,
+    head_logits,
+    upsample,
+)
 from mapsam.segmentation.inference import Segmenter, evaluate
 from mapsam.segmentation.model import build_model
 
 Plan = Callable[[int], Sequence[int]]
 """epoch -> the dataset indices to visit in that epoch, in order."""
+Evaluator = Callable[[nn.Module], ConfusionMatrix]
+"""model -> its confusion matrix on some frames, recorded per epoch as ``<name>_miou``."""
 
 
 @dataclass
@@ -95,6 +106,14 @@ def train_mode(model: nn.Module, cfg: TrainConfig) -> None:
                 m.eval()
 
 
+def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
+    """Linear warm-up over ``cfg.warmup_steps``, then the poly decay over the remaining steps."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    rest = max(1, total - cfg.warmup_steps)
+    return max(0.0, 1 - (step - cfg.warmup_steps) / rest) ** cfg.poly_power
+
+
 def _optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "sgd":
@@ -118,6 +137,8 @@ def fit(
     run_config: dict[str, Any] | None = None,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
     save_half: bool = False,
+    logits: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    evaluators: dict[str, Evaluator] | None = None,
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.epochs``, checkpointing after every epoch.
 
@@ -126,6 +147,11 @@ def fit(
     A different config there is an error rather than a silent overwrite. ``run_config`` is the
     resolved config to record (default: ``cfg``); ``save_half`` stores the final weights as
     float16 (the resume state stays float32, so resuming stays exact).
+
+    ``logits`` maps a batch of the dataset's inputs to logits (default: the whole model on
+    images; the cached-features stage passes the head on encoder features); logits smaller
+    than the targets are upsampled as DeepLabV3 does. ``evaluators`` add per-epoch scores
+    (e.g. ``train``) beside ``val``, the network on ``val_samples``.
     """
     if cfg.batch_size < 2:
         raise InputError(f"batch size {cfg.batch_size}: needs >= 2 (batch norm in the ASPP head)")
@@ -146,8 +172,14 @@ def fit(
     model.to(device)
     optimizer = _optimizer(model, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: max(0.0, 1 - step / total_steps) ** cfg.poly_power
+        optimizer, lambda step: lr_factor(step, total_steps, cfg)
     )
+    forward = logits or (lambda x: model(x)["out"])
+    scores = dict(evaluators or {})
+    if val_samples:
+        scores["val"] = lambda m: evaluate(
+            Segmenter(m, device, batch_size=cfg.batch_size), val_samples
+        )
     history: list[dict[str, Any]] = []
     start_epoch = 0
     if ckpt_path is not None and ckpt_path.exists():
@@ -184,8 +216,8 @@ def fit(
             if not (targets != IGNORE_INDEX).any():
                 scheduler.step()
                 continue
-            logits = model(images)["out"]
-            loss = F.cross_entropy(logits, targets, weight=weights, ignore_index=IGNORE_INDEX)
+            out = upsample(forward(images), targets.shape[-2:])
+            loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -198,10 +230,11 @@ def fit(
             "steps": len(loader),
             "train_seconds": time.perf_counter() - start,
         }
-        if val_samples:
-            cm = evaluate(Segmenter(model, device, batch_size=cfg.batch_size), val_samples)
-            validation = cm.to_dict()
-            entry["val_miou"] = validation["miou"]
+        for name, score in scores.items():
+            summary = score(model).to_dict()
+            entry[f"{name}_miou"] = summary["miou"]
+            if name == "val":
+                validation = summary
         entry["seconds"] = time.perf_counter() - start
         history.append(entry)
         if ckpt_path is not None:
@@ -272,6 +305,86 @@ def source_samples(
     return train, val
 
 
+def spread(n: int, k: int) -> list[int]:
+    """``k`` indices spread evenly over ``range(n)`` (all of them when k >= n)."""
+    if k >= n:
+        return list(range(n))
+    return np.linspace(0, n - 1, k).round().astype(int).tolist()
+
+
+def stage_path(checkpoint: Path, stage: str) -> Path:
+    """Where a stage of source training keeps its own checkpoint: ``model.head.pt``."""
+    return checkpoint.with_name(f"{checkpoint.stem}.{stage}{checkpoint.suffix}")
+
+
+def train_head(
+    model: nn.Module,
+    train_samples: Sequence[LabelledFrame],
+    val_samples: Sequence[LabelledFrame],
+    cfg: SourceConfig,
+    out: Path,
+    record: dict[str, Any],
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """The cached-features stage: the encoder frozen, its features computed once per frame
+    and variant, the head trained ``cfg.head.head_epochs`` on them (resumable at
+    ``model.head.pt``). Scores every epoch come from cached features too."""
+    head = cfg.head
+    device = pick_device(cfg.train.device)
+    cache_root = Path(head.cache_dir) if head.cache_dir else out.with_name(out.stem + ".features")
+    train_cache = build_feature_cache(
+        model.backbone,
+        cfg.backbone,
+        train_samples,
+        cache_root / "train",
+        cfg.size,
+        head.cache_variants,
+        device,
+        desc="cache train features",
+    )
+    evaluators: dict[str, Evaluator] = {}
+    if val_samples:
+        val_cache = build_feature_cache(
+            model.backbone,
+            cfg.backbone,
+            val_samples,
+            cache_root / "val",
+            cfg.size,
+            1,
+            device,
+            desc="cache val features",
+        )
+        evaluators["val"] = lambda m: evaluate_cached(m, val_cache)
+    if cfg.train_eval:
+        subset = spread(len(train_cache), cfg.train_eval)
+        evaluators["train"] = lambda m: evaluate_cached(m, train_cache, subset)
+    stage_cfg = dataclasses.replace(
+        cfg.train,
+        epochs=head.head_epochs,
+        lr=head.head_lr,
+        batch_size=head.head_batch_size,
+        warmup_steps=head.head_warmup_steps,
+        freeze_bn=False,
+    )
+    for p in model.backbone.parameters():
+        p.requires_grad_(False)
+    try:
+        return fit(
+            model,
+            FeatureDataset(train_cache, seed=cfg.train.seed),
+            stage_cfg,
+            cfg.backbone,
+            checkpoint=stage_path(out, "head"),
+            run_config={**record, "stage": "head"},
+            on_epoch=None if on_epoch is None else lambda e: on_epoch({**e, "stage": "head"}),
+            logits=lambda feats: head_logits(model, feats),
+            evaluators=evaluators,
+        )
+    finally:
+        for p in model.backbone.parameters():
+            p.requires_grad_(True)
+
+
 def train_source(
     scenes: Sequence[str | Path],
     out: str | Path,
@@ -281,7 +394,10 @@ def train_source(
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
 ) -> TrainResult:
     """Train the source model on GT of ``scenes``; validate on ``val_scenes`` (or held-out
-    frames); resumable at ``out``."""
+    frames); resumable at ``out``. With ``cfg.head.cache_features`` the head first trains on
+    cached encoder features (:func:`train_head`) and ``cfg.train.epochs`` (may be 0) then
+    fine-tune the whole network from there."""
+    out = Path(out)
     train_scenes = [Scene(p, size=cfg.size, label_map=label_map) for p in scenes]
     val = [Scene(p, size=cfg.size, label_map=label_map) for p in val_scenes]
     train_samples, val_samples = source_samples(train_scenes, cfg.every, val)
@@ -295,8 +411,30 @@ def train_source(
     }
     seed_everything(cfg.train.seed)
     model = build_model(cfg.backbone, pretrained=cfg.pretrained)
+    head_history: list[dict[str, Any]] = []
+    if cfg.head.cache_features:
+        head = train_head(model, train_samples, val_samples, cfg, out, record, on_epoch)
+        head_history = [{**h, "stage": "head"} for h in head.history]
+        if cfg.train.epochs == 0:
+            save_checkpoint(
+                out,
+                model,
+                cfg.backbone,
+                record,
+                {"history": head_history, "validation": head.validation},
+                half=cfg.half,
+            )
+            _write_summary(out, cfg.backbone, record, head_history, head.validation, True)
+            return TrainResult(model, head_history, head.validation)
     dataset = SegmentationDataset(train_samples, cfg.augment, seed=cfg.train.seed)
-    return fit(
+    evaluators: dict[str, Evaluator] = {}
+    if cfg.train_eval:
+        device = pick_device(cfg.train.device)
+        subset = [train_samples[i] for i in spread(len(train_samples), cfg.train_eval)]
+        evaluators["train"] = lambda m: evaluate(
+            Segmenter(m, device, batch_size=cfg.train.batch_size), subset
+        )
+    result = fit(
         model,
         dataset,
         cfg.train,
@@ -306,4 +444,9 @@ def train_source(
         run_config=record,
         on_epoch=on_epoch,
         save_half=cfg.half,
+        evaluators=evaluators,
     )
+    if head_history:
+        summary = read_json(summary_path(out), "training record")
+        write_json(summary_path(out), {**summary, "head_history": head_history})
+    return result
