@@ -20,6 +20,7 @@ COMMANDS = (
     "mapsam.cli.generate",
     "mapsam.cli.segment",
     "mapsam.cli.train_source",
+    "mapsam.cli.evaluate",
     "mapsam.cli.map",
     "mapsam.cli.render",
     "mapsam.cli.refine",

@@ -75,6 +75,11 @@ class HeadStageConfig:
     head_lr: float = option(1e-3, "peak learning rate of the head stage")
     head_batch_size: int = option(16, "frames per step of the head stage")
     head_warmup_steps: int = option(100, "warm-up steps of the head stage")
+    head_crop: float = option(
+        0.5,
+        "train the head on random windows of this share of the feature map's width and "
+        "height (the head's cost is proportional to the area; 1 = whole maps)",
+    )
 
 
 @dataclass

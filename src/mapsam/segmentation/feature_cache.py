@@ -188,11 +188,17 @@ def open_feature_cache(folder: str | Path) -> FeatureCache:
 
 class FeatureDataset(Dataset):
     """Cached frames as (features (C,h,w), target (H,W) int64, -1 = ignore); each epoch draws
-    one variant per frame from (seed, epoch, index), so a resume sees the same samples."""
+    one variant per frame, and with ``crop`` < 1 a random window of that share of the feature
+    map's width and height with the labels under it, from (seed, epoch, index) alone, so a
+    resume sees the same samples. The head's cost is proportional to the window's area, and
+    the encoder saw the whole frame, so a crop keeps the features' full context."""
 
-    def __init__(self, cache: FeatureCache, seed: int = 0) -> None:
+    def __init__(self, cache: FeatureCache, seed: int = 0, crop: float = 1.0) -> None:
+        if not 0 < crop <= 1:
+            raise InputError(f"feature crop share {crop}: must be in (0, 1]")
         self.cache = cache
         self.seed = seed
+        self.crop = crop
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -210,6 +216,15 @@ class FeatureDataset(Dataset):
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.epoch, index])
         feats, labels = self.cache.item(index, int(rng.integers(self.cache.variants)))
+        if self.crop < 1:
+            (h, w), (H, W) = feats.shape[-2:], labels.shape
+            ch, cw = max(1, round(h * self.crop)), max(1, round(w * self.crop))
+            y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+            feats = feats[:, y0 : y0 + ch, x0 : x0 + cw]
+            # The pixels under the window; one size for every window, so batches stack.
+            lh, lw = round(ch * H / h), round(cw * W / w)
+            ly, lx = min(round(y0 * H / h), H - lh), min(round(x0 * W / w), W - lw)
+            labels = labels[ly : ly + lh, lx : lx + lw]
         return feats, torch.from_numpy(nyu40.class_to_channel(labels))
 
 

@@ -371,7 +371,7 @@ def train_head(
     try:
         return fit(
             model,
-            FeatureDataset(train_cache, seed=cfg.train.seed),
+            FeatureDataset(train_cache, seed=cfg.train.seed, crop=head.head_crop),
             stage_cfg,
             cfg.backbone,
             checkpoint=stage_path(out, "head"),
