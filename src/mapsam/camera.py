@@ -10,15 +10,18 @@ returns the same kind.
 from __future__ import annotations
 
 import re
-from typing import TypeVar
+import sys
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import cv2
 import numpy as np
-import torch
 
 from mapsam.errors import InputError
 
-Array = TypeVar("Array", np.ndarray, torch.Tensor)
+if TYPE_CHECKING:
+    import torch
+
+Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 Size = tuple[int, int]
 """Image size as (width, height), the way people write it: 320x240."""
 
@@ -44,10 +47,17 @@ def format_size(size: Size) -> str:
     return f"{size[0]}x{size[1]}"
 
 
+def _is_tensor(x: Any) -> bool:
+    """True for a torch tensor; torch is not imported for it (a tensor exists only once torch
+    is loaded), so that numpy-only callers such as the CLI start fast."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
+
+
 def is_finite_pose(pose: np.ndarray | torch.Tensor) -> bool:
     """False for the -inf / NaN poses ScanNet uses to mark frames without tracking."""
-    if isinstance(pose, torch.Tensor):
-        return bool(torch.isfinite(pose).all())
+    if _is_tensor(pose):
+        return bool(pose.isfinite().all())
     return bool(np.isfinite(pose).all())
 
 
@@ -91,15 +101,15 @@ def scale_intrinsics(K: Array, from_size: Size, to_size: Size) -> Array:
     """
     sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
     S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-    if isinstance(K, torch.Tensor):
-        return torch.as_tensor(S, dtype=K.dtype, device=K.device) @ K
+    if _is_tensor(K):
+        return K.new_tensor(S) @ K
     return S @ np.asarray(K, dtype=np.float64)
 
 
 def invert_pose(pose: Array) -> Array:
     """Inverse of rigid transforms (..., 4, 4) without a general matrix inverse."""
     rot, t = pose[..., :3, :3], pose[..., :3, 3:]
-    rot_t = rot.transpose(-1, -2) if isinstance(pose, torch.Tensor) else np.swapaxes(rot, -1, -2)
+    rot_t = rot.transpose(-1, -2) if _is_tensor(pose) else np.swapaxes(rot, -1, -2)
     out = pose * 0
     out[..., :3, :3] = rot_t
     out[..., :3, 3:] = -(rot_t @ t)
@@ -114,7 +124,9 @@ def transform_points(points: Array, pose: Array) -> Array:
 
 def pixel_grid(width: int, height: int, like: Array) -> tuple[Array, Array]:
     """(u, v) coordinates of every pixel, each (height, width), of the same kind as ``like``."""
-    if isinstance(like, torch.Tensor):
+    if _is_tensor(like):
+        import torch
+
         v, u = torch.meshgrid(
             torch.arange(height, dtype=like.dtype, device=like.device),
             torch.arange(width, dtype=like.dtype, device=like.device),
@@ -123,6 +135,10 @@ def pixel_grid(width: int, height: int, like: Array) -> tuple[Array, Array]:
         return u, v
     v, u = np.mgrid[0:height, 0:width].astype(like.dtype)
     return u, v
+
+
+def _stack_like(x: Any) -> Any:
+    return sys.modules["torch"].stack if _is_tensor(x) else np.stack
 
 
 def backproject(depth: Array, K: Array, pose: Array | None = None) -> Array:
@@ -135,7 +151,7 @@ def backproject(depth: Array, K: Array, pose: Array | None = None) -> Array:
     K = K[..., None, None, :, :]
     x = (u - K[..., 0, 2]) / K[..., 0, 0] * depth
     y = (v - K[..., 1, 2]) / K[..., 1, 1] * depth
-    stack = torch.stack if isinstance(depth, torch.Tensor) else np.stack
+    stack = _stack_like(depth)
     points = stack([x, y, depth], -1)
     if pose is None:
         return points
@@ -152,10 +168,10 @@ def project(points: Array, K: Array, pose: Array | None = None) -> tuple[Array, 
     if pose is not None:
         points = transform_points(points, invert_pose(pose))
     z = points[..., 2]
-    safe = torch.where(z > 0, z, 1) if isinstance(z, torch.Tensor) else np.where(z > 0, z, 1)
+    safe = z.where(z > 0, 1) if _is_tensor(z) else np.where(z > 0, z, 1)
     u = K[..., None, 0, 0] * points[..., 0] / safe + K[..., None, 0, 2]
     v = K[..., None, 1, 1] * points[..., 1] / safe + K[..., None, 1, 2]
-    stack = torch.stack if isinstance(points, torch.Tensor) else np.stack
+    stack = _stack_like(points)
     return stack([u, v], -1), z
 
 
@@ -172,3 +188,28 @@ def warp_to_intrinsics(
     M = (np.asarray(K_src, dtype=np.float64) @ np.linalg.inv(K_dst))[:2]
     flags = (cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP
     return cv2.warpAffine(image, M, dst_size, flags=flags, borderMode=cv2.BORDER_CONSTANT)
+
+
+def register_depth(
+    depth: np.ndarray, K_src: np.ndarray, K_dst: np.ndarray, dst_size: Size, src_to_dst: np.ndarray
+) -> np.ndarray:
+    """Depth of one camera as the other camera of the rig sees it (Kinect-style colour and depth
+    cameras a few centimetres apart).
+
+    The image is first brought to the destination intrinsics (:func:`warp_to_intrinsics`, so
+    that resolution changes leave no holes); then every measured pixel is back-projected, moved
+    by ``src_to_dst`` (4x4, source to destination camera coordinates) and projected to its
+    nearest pixel, the nearest surface winning where several land. Pixels nothing lands on
+    (occluded from the depth camera, or outside it) get 0, no measurement.
+    """
+    w, h = dst_size
+    same_centre = warp_to_intrinsics(depth, K_src, K_dst, dst_size, nearest=True)
+    measured = same_centre > 0
+    points = backproject(same_centre.astype(np.float64), K_dst)[measured]
+    uv, z = project(transform_points(points, np.asarray(src_to_dst, dtype=np.float64)), K_dst)
+    u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.full(h * w, np.inf)
+    np.minimum.at(out, v[inside] * w + u[inside], z[inside])
+    out[np.isinf(out)] = 0
+    return out.reshape(h, w).astype(np.float32)

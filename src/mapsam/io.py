@@ -82,15 +82,21 @@ def read_single_channel(path: str | Path, dtypes: tuple[type, ...], what: str) -
     return image
 
 
-def read_matrix(path: str | Path, shape: tuple[int, int], what: str) -> np.ndarray:
-    """Read a whitespace-separated text matrix (ScanNet poses and intrinsics)."""
+def read_numbers(path: str | Path, what: str) -> np.ndarray:
+    """Read the whitespace-separated numbers of a text file, flat, as float64."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: {what} file not found")
     try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
-    except ValueError as e:
+        return np.array(path.read_text().split(), dtype=np.float64)
+    except (ValueError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: {what} does not parse as numbers ({e})") from None
+
+
+def read_matrix(path: str | Path, shape: tuple[int, int], what: str) -> np.ndarray:
+    """Read a whitespace-separated text matrix (ScanNet poses and intrinsics)."""
+    path = Path(path)
+    values = read_numbers(path, what)
     if values.size != shape[0] * shape[1]:
         raise InputError(
             f"{path}: {what} must hold {shape[0]}x{shape[1]} numbers, found {values.size}"

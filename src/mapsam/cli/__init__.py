@@ -1,8 +1,10 @@
 """The ``mapsam`` command: one subcommand per stage, each in its own module of this package.
 
-A command module defines ``register(subparsers)``, which adds its parser and sets ``run``
-(a function of the parsed args returning an exit code). Modules import heavy libraries
-(torch models, onnxruntime, pybullet) inside ``run`` so that ``mapsam --help`` stays fast.
+A command module defines ``HELP`` (its one-line summary) and ``register(subparsers)``, which
+adds its parser and sets ``run`` (a function of the parsed args returning an exit code). Only the
+command being run is registered; the others are listed by name and ``HELP``, so that
+``mapsam --help`` and ``--version`` import no torch. Modules keep heavy imports (torch models,
+onnxruntime, pybullet) inside ``register`` and ``run``.
 """
 
 from __future__ import annotations
@@ -14,40 +16,52 @@ import sys
 from mapsam import __version__
 from mapsam.errors import InputError
 
-COMMANDS = (
-    "mapsam.cli.info",
-    "mapsam.cli.bench",
-    "mapsam.cli.generate",
-    "mapsam.cli.segment",
-    "mapsam.cli.train_source",
-    "mapsam.cli.map",
-    "mapsam.cli.render",
-    "mapsam.cli.refine",
-    "mapsam.cli.import_bag",
-    "mapsam.cli.run",
-    "mapsam.cli.experiment",
-    "mapsam.cli.report",
-    "mapsam.cli.adapt",
-    "mapsam.cli.adapt_report",
-    "mapsam.cli.online",
-)
-"""Command modules, in the order ``mapsam --help`` lists them."""
+COMMANDS = {
+    "info": "mapsam.cli.info",
+    "bench": "mapsam.cli.bench",
+    "generate": "mapsam.cli.generate",
+    "segment": "mapsam.cli.segment",
+    "train-source": "mapsam.cli.train_source",
+    "map": "mapsam.cli.map",
+    "render": "mapsam.cli.render",
+    "refine": "mapsam.cli.refine",
+    "import": "mapsam.cli.import_scene",
+    "import-bag": "mapsam.cli.import_bag",
+    "run": "mapsam.cli.run",
+    "experiment": "mapsam.cli.experiment",
+    "report": "mapsam.cli.report",
+    "adapt": "mapsam.cli.adapt",
+    "adapt-report": "mapsam.cli.adapt_report",
+    "online": "mapsam.cli.online",
+}
+"""Command name -> module, in the order ``mapsam --help`` lists them."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_of(argv: list[str]) -> str | None:
+    """The subcommand named on the command line (the top level takes no option values)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with ``command`` registered in full (every command when it is ``"*"``)."""
     parser = argparse.ArgumentParser(
         prog="mapsam",
         description="Adapt an indoor segmentation network to a new place without human labels.",
     )
     parser.add_argument("--version", action="version", version=f"mapsam {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        importlib.import_module(name).register(sub)
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        if command in (name, "*"):
+            module.register(sub)
+        else:
+            sub.add_parser(name, help=module.HELP)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(command_of(argv)).parse_args(argv)
     try:
         return int(args.run(args) or 0)
     except InputError as e:

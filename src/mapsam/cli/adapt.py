@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+HELP = "fine-tune DeepLabV3 scene after scene on its own refined/pseudo labels, with replay"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.adaptation.config import AdaptConfig
@@ -17,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "adapt",
-        help="fine-tune DeepLabV3 scene after scene on its own refined/pseudo labels, with replay",
+        help=HELP,
     )
     p.add_argument("scenes", nargs="+", help="scene folders, in the order they are visited")
     p.add_argument("--checkpoint", required=True, help="the source model to start from")

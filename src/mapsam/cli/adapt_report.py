@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import argparse
 
+HELP = "table and figure comparing `mapsam adapt` runs"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("adapt-report", help="table and figure comparing `mapsam adapt` runs")
+    p = sub.add_parser("adapt-report", help=HELP)
     p.add_argument("runs", nargs="+", help="adaptation run folders")
     p.add_argument("--names", nargs="*", default=None, help="a label per run (default: folder)")
     p.add_argument("--out", required=True, help="folder for adaptation.md and adaptation.png")

@@ -20,8 +20,11 @@ BENCHES: dict[str, str] = {
 """Stage name -> module holding its benchmark."""
 
 
+HELP = "benchmark a stage (speed, memory) and print the figures"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmark a stage (speed, memory) and print the figures")
+    p = sub.add_parser("bench", help=HELP)
     stages = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
     for name, module in BENCHES.items():
         bench = importlib.import_module(module)

@@ -6,6 +6,8 @@ import argparse
 
 from mapsam.config import add_arguments
 
+HELP = "voxel x SAM size x prompting matrix and ablations, then the report"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.pipeline.config import RunConfig
@@ -13,7 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "experiment",
-        help="voxel x SAM size x prompting matrix and ablations, then the report",
+        help=HELP,
     )
     p.add_argument("scenes", nargs="+", help="scene folders (ScanNet layout)")
     p.add_argument("--out", required=True, help="run folder (shared with mapsam run; resumable)")

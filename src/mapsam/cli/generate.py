@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+HELP = "generate synthetic indoor RGB-D scenes (source / target domains) with exact GT"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
@@ -11,7 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "generate",
-        help="generate synthetic indoor RGB-D scenes (source / target domains) with exact GT",
+        help=HELP,
         description="Write synthetic rooms in the ScanNet layout: colour, depth (mm), poses, "
         "intrinsics, NYU40 labels and each scene's recipe.json.",
     )

@@ -15,13 +15,16 @@ def _size_or_native(text: str):
     return None if text == "native" else parse_size(text)
 
 
+HELP = "convert a ROS bag (colour, depth, camera info, pose) into a ScanNet-layout scene"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
     from mapsam.data.rosbag.options import BagSync, BagTopics
 
     p = sub.add_parser(
         "import-bag",
-        help="convert a ROS bag (colour, depth, camera info, pose) into a ScanNet-layout scene",
+        help=HELP,
     )
     p.add_argument("bag", help="ROS 1 .bag file, or ROS 2 bag folder (sqlite3 or mcap)")
     p.add_argument("--out", required=True, help="scene folder to write (must hold no scene yet)")

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
 from mapsam.cli.common import add_scene_arguments, print_json
 
+HELP = "summarise a ScanNet-layout scene (frames, poses, sizes, depth statistics, GT)"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("info", help="summarise a ScanNet-layout scene (frames, poses, sizes, GT)")
+    p = sub.add_parser("info", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
     add_scene_arguments(p)
     p.add_argument("--every", type=int, default=1, help="take every k-th frame (default: 1)")
@@ -19,9 +22,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def scene_summary(scene, every: int = 1) -> dict:
-    """Counts, sizes and the GT class histogram (pixels at the working size, valid frames)."""
+    """Counts, sizes, depth statistics and its warning, and the GT class histogram (pixels at
+    the working size, valid frames)."""
     from mapsam import labels as nyu40
     from mapsam.camera import format_size
+    from mapsam.data.depth_check import depth_statistics, depth_warning, scene_depth_scale
     from mapsam.data.selection import select_frames
     from mapsam.progress import progress
 
@@ -29,6 +34,7 @@ def scene_summary(scene, every: int = 1) -> dict:
     hist = np.zeros(nyu40.NUM_CLASSES + 1, dtype=np.int64)
     for i in progress(sel.valid, "GT histogram"):
         hist += np.bincount(scene.read_gt(i).ravel(), minlength=len(hist))
+    depth = depth_statistics(scene, sel.frames or scene.frame_ids)
     return {
         "scene": str(scene.root),
         "label_space": scene.label_space,
@@ -43,6 +49,8 @@ def scene_summary(scene, every: int = 1) -> dict:
         "color_size": format_size(scene.color_size),
         "depth_size": format_size(scene.depth_size),
         "working_size": format_size(scene.working_size),
+        "depth": depth,
+        "depth_warning": depth_warning(depth, scene_depth_scale(scene)),
         "gt_class_pixels": {nyu40.NAMES[c]: int(hist[c]) for c in np.flatnonzero(hist[1:]) + 1},
     }
 
@@ -57,8 +65,19 @@ def run(args: argparse.Namespace) -> int:
         return 0
     width = max(len(k) for k in summary)
     for key, value in summary.items():
-        if key != "gt_class_pixels":
+        if key not in ("gt_class_pixels", "depth", "depth_warning"):
             print(f"{key:<{width}}  {value}")
+    d = summary["depth"]
+    print(f"{'depth':<{width}}  {100 * d['valid_share']:.1f}% valid", end="")
+    if "median_m" in d:
+        print(
+            f", median {d['median_m']:.3f} m, 5-95% {d['p5_m']:.3f}-{d['p95_m']:.3f} m "
+            f"({d['frames_sampled']} frames sampled)",
+            end="",
+        )
+    print()
+    if summary["depth_warning"]:
+        print(f"warning: {summary['depth_warning']}", file=sys.stderr)
     total = sum(summary["gt_class_pixels"].values()) or 1
     print("GT classes (share of labelled pixels):")
     ranked = sorted(summary["gt_class_pixels"].items(), key=lambda kv: -kv[1])

@@ -13,12 +13,14 @@ from pathlib import Path
 
 from mapsam.cli.common import add_scene_arguments, print_json
 
+HELP = "fuse a scene's depth and labels into a semantic TSDF map"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
     from mapsam.mapping.config import MapConfig
 
-    p = sub.add_parser("map", help="fuse a scene's depth and labels into a semantic TSDF map")
+    p = sub.add_parser("map", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
     p.add_argument(
         "--labels", default="gt", help="'gt', 'none', or a folder of <frame_id>.png label images"
@@ -35,9 +37,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
     import time
 
     from mapsam.config import from_args, to_dict
+    from mapsam.data.depth_check import check_scene_depth
     from mapsam.data.label_folder import read_confidence, read_labels
     from mapsam.data.scannet import Scene
     from mapsam.data.selection import select_frames
@@ -60,6 +64,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     smap = SemanticMap(cfg, pick_device(args.device))
     sel = select_frames(scene, every=args.every, read_gt=False)
+    warning = check_scene_depth(scene, sel.frames)
+    if warning:
+        print(f"warning: {scene.root}: {warning}", file=sys.stderr)
     start = time.perf_counter()
     for i in progress(sel.frames, f"{scene.name}: integrate"):
         labels = confidence = None
@@ -87,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
         "mesh": None if args.no_mesh else str(mesh_path),
         "mesh_faces": faces,
         "frames": len(sel.frames),
+        "depth_warning": warning,
         "counters": dict(smap.counters),
         "seconds": seconds,
         "frames_per_second": len(sel.frames) / seconds if seconds else None,

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+HELP = "stream a scene folder or ROS bag: segment, map, refine keyframes, train meanwhile"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.adaptation.config import OnlineRunConfig
@@ -20,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "online",
-        help="stream a scene folder or ROS bag: segment, map, refine keyframes, train meanwhile",
+        help=HELP,
     )
     p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
     p.add_argument("--checkpoint", required=True, help="the model to start from")

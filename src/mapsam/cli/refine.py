@@ -16,13 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from mapsam.config import add_arguments
-from mapsam.refinement.backends import SegmenterConfig
-from mapsam.refinement.config import RefineConfig
+HELP = "refine pseudo-labels with SAM (calculated or grid prompts)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("refine", help="refine pseudo-labels with SAM (calculated or grid prompts)")
+    from mapsam.config import add_arguments
+    from mapsam.refinement.backends import SegmenterConfig
+    from mapsam.refinement.config import RefineConfig
+
+    p = sub.add_parser("refine", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout) holding the colour images")
     p.add_argument("--pseudo", required=True, help="folder of pseudo-labels <frame>.png")
     p.add_argument("--out", required=True, help="output folder")
@@ -66,8 +68,8 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.errors import InputError
     from mapsam.io import read_single_channel, write_image, write_json
     from mapsam.progress import progress
-    from mapsam.refinement.backends import build_segmenter
-    from mapsam.refinement.config import preset_string
+    from mapsam.refinement.backends import SegmenterConfig, build_segmenter
+    from mapsam.refinement.config import RefineConfig, preset_string
     from mapsam.refinement.embedding_cache import EmbeddingCache
     from mapsam.refinement.refiner import check_same_aspect, refine_image
 

@@ -13,9 +13,11 @@ import argparse
 
 from mapsam.cli.common import add_scene_arguments, print_json
 
+HELP = "ray cast a semantic map into a scene's frames"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("render", help="ray cast a semantic map into a scene's frames")
+    p = sub.add_parser("render", help=HELP)
     p.add_argument("map", help="map file written by 'mapsam map'")
     p.add_argument("scene", help="scene folder (ScanNet layout) whose poses are rendered")
     p.add_argument("--out", required=True, help="output folder for <frame_id>.png pseudo-labels")

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 
+HELP = "write RUN/report.html (self-contained) and RUN/report.md"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="write RUN/report.html (self-contained) and RUN/report.md")
+    p = sub.add_parser("report", help=HELP)
     p.add_argument("run_dir", help="a folder written by mapsam run or mapsam experiment")
     p.set_defaults(run=run)
 

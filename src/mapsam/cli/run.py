@@ -6,13 +6,13 @@ import argparse
 
 from mapsam.config import add_arguments
 
+HELP = "segment -> integrate -> render -> refine -> evaluate, for each scene"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.pipeline.config import RunConfig
 
-    p = sub.add_parser(
-        "run", help="segment -> integrate -> render -> refine -> evaluate, for each scene"
-    )
+    p = sub.add_parser("run", help=HELP)
     p.add_argument("scenes", nargs="+", help="scene folders (ScanNet layout)")
     p.add_argument("--out", required=True, help="run folder (re-runs reuse and resume it)")
     add_arguments(p, RunConfig)
@@ -45,13 +45,21 @@ def print_summary(result: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     from mapsam.config import from_args
+    from mapsam.data.depth_check import check_scene_depth
+    from mapsam.data.scannet import Scene
     from mapsam.pipeline.config import RunConfig
     from mapsam.pipeline.run import run_pipeline
 
     cfg = from_args(RunConfig, args)
+    for scene_dir in args.scenes:
+        scene = Scene(scene_dir, size=cfg.frames.size)
+        warning = check_scene_depth(scene)
+        if warning:
+            print(f"warning: {scene.root}: {warning}", file=sys.stderr)
     result = run_pipeline([Path(s) for s in args.scenes], Path(args.out), cfg)
     print_summary(result)
     print(f"run folder: {args.out} (metrics.json, config.json)")

@@ -24,8 +24,11 @@ def add_checkpoint_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+HELP = "label a scene's frames with DeepLabV3 (PNGs + confidence)"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("segment", help="label a scene's frames with DeepLabV3 (PNGs + confidence)")
+    p = sub.add_parser("segment", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
     add_checkpoint_arguments(p)
     p.add_argument("--out", required=True, help="output folder for <frame_id>.png labels")

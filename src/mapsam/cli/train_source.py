@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+HELP = "train DeepLabV3 on scenes with GT (resumable; config and metrics beside CKPT)"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
@@ -12,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "train-source",
-        help="train DeepLabV3 on scenes with GT (resumable; config and metrics beside CKPT)",
+        help=HELP,
     )
     p.add_argument("scenes", nargs="+", help="training scene folders (ScanNet layout, with GT)")
     p.add_argument("--out", required=True, help="checkpoint to write (its record: CKPT.json)")

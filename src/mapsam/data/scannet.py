@@ -1,9 +1,13 @@
 """The ScanNet scene layout: reading it lazily and writing it (the one owner of file names).
 
 ``<scene>/color/<i>.jpg`` (or .png), ``depth/<i>.png`` (uint16 mm), ``pose/<i>.txt`` (4x4
-camera-to-world), ``intrinsic/intrinsic_color.txt`` and ``intrinsic_depth.txt`` (4x4),
-``label-filt/<i>.png`` (uint16 ScanNet ids, or NYU40 ids when ``mapsam.json`` says
-``"label_space": "nyu40"``). File names are unpadded integers.
+camera-to-world of the colour camera), ``intrinsic/intrinsic_color.txt`` and
+``intrinsic_depth.txt`` (3x3 or 4x4), optionally ``intrinsic/extrinsic_color.txt`` and
+``extrinsic_depth.txt`` (4x4 pose of each camera on the rig, as ScanNet exports them; depth is
+moved into the colour camera when they differ), ``label-filt/<i>.png`` (uint16 ScanNet ids, or
+NYU40 ids when ``mapsam.json`` says ``"label_space": "nyu40"``). The writer uses unpadded
+integer names; the reader also takes zero-padded ones (``color/000042.jpg`` with
+``pose/000042.txt``), the frame id being the integer.
 """
 
 from __future__ import annotations
@@ -22,7 +26,9 @@ from mapsam.camera import (
     Size,
     check_intrinsics,
     check_pose,
+    invert_pose,
     is_finite_pose,
+    register_depth,
     scale_intrinsics,
     warp_to_intrinsics,
 )
@@ -31,6 +37,7 @@ from mapsam.errors import InputError
 from mapsam.io import (
     read_json,
     read_matrix,
+    read_numbers,
     read_rgb,
     read_single_channel,
     write_image,
@@ -41,6 +48,8 @@ from mapsam.io import (
 COLOR_DIR, DEPTH_DIR, POSE_DIR, LABEL_DIR = "color", "depth", "pose", "label-filt"
 INTRINSIC_COLOR = Path("intrinsic", "intrinsic_color.txt")
 INTRINSIC_DEPTH = Path("intrinsic", "intrinsic_depth.txt")
+EXTRINSIC_COLOR = Path("intrinsic", "extrinsic_color.txt")
+EXTRINSIC_DEPTH = Path("intrinsic", "extrinsic_depth.txt")
 META_FILE = "mapsam.json"
 DEPTH_SHIFT = 1000.0
 """ScanNet stores depth as uint16 millimetres."""
@@ -53,11 +62,26 @@ DEFAULT_SIZE: Size = (320, 240)
 
 
 def _frame_ids(color_dir: Path) -> dict[int, Path]:
+    """Colour files by frame id; names are integers, zero-padded or not, but one per id."""
     found: dict[int, Path] = {}
     for p in color_dir.iterdir():
         if p.suffix.lower() in COLOR_EXTENSIONS and p.stem.isdigit():
+            if int(p.stem) in found:
+                raise InputError(
+                    f"{p}: frame {int(p.stem)} already has {found[int(p.stem)].name}; "
+                    "one colour image per frame id"
+                )
             found[int(p.stem)] = p
     return dict(sorted(found.items()))
+
+
+def read_intrinsics(path: Path, what: str) -> np.ndarray:
+    """A 3x3 or 4x4 (ScanNet) intrinsics text file as a checked 3x3 K."""
+    values = read_numbers(path, what)
+    if values.size not in (9, 16):
+        raise InputError(f"{path}: {what} must hold 3x3 or 4x4 numbers, found {values.size}")
+    side = 3 if values.size == 9 else 4
+    return check_intrinsics(values.reshape(side, side), str(path))
 
 
 class Scene:
@@ -122,13 +146,22 @@ class Scene:
     # -- geometry -------------------------------------------------------------------------
     @functools.cached_property
     def K_color_native(self) -> np.ndarray:
-        path = self.root / INTRINSIC_COLOR
-        return check_intrinsics(read_matrix(path, (4, 4), "colour intrinsics"), str(path))
+        return read_intrinsics(self.root / INTRINSIC_COLOR, "colour intrinsics")
 
     @functools.cached_property
     def K_depth_native(self) -> np.ndarray:
-        path = self.root / INTRINSIC_DEPTH
-        return check_intrinsics(read_matrix(path, (4, 4), "depth intrinsics"), str(path))
+        return read_intrinsics(self.root / INTRINSIC_DEPTH, "depth intrinsics")
+
+    @functools.cached_property
+    def depth_to_color(self) -> np.ndarray | None:
+        """4x4 transform from depth-camera to colour-camera coordinates, or None when the
+        scene has no extrinsics or they coincide (the cameras share a centre)."""
+        paths = [self.root / EXTRINSIC_COLOR, self.root / EXTRINSIC_DEPTH]
+        if not all(p.exists() for p in paths):
+            return None
+        color, depth = (check_pose(read_matrix(p, (4, 4), "extrinsic"), str(p)) for p in paths)
+        offset = invert_pose(color) @ depth
+        return None if np.allclose(offset, np.eye(4), rtol=0, atol=1e-9) else offset
 
     @functools.cached_property
     def color_size(self) -> Size:
@@ -160,15 +193,25 @@ class Scene:
             return self.K_color
         return scale_intrinsics(self.K_depth_native, self.depth_size, self.working_size)
 
+    def _frame_file(self, folder: str, frame_id: int, suffix: str) -> Path:
+        """A frame's file in ``folder``, named like its colour image (zero-padded or not)."""
+        colour = self._color_files.get(frame_id)
+        path = self.root / folder / f"{colour.stem if colour else frame_id}{suffix}"
+        plain = self.root / folder / f"{frame_id}{suffix}"
+        return plain if not path.exists() and plain.exists() else path
+
     def read_pose(self, frame_id: int) -> np.ndarray:
         """Camera-to-world pose; non-finite poses are returned as they are (frames to skip)."""
-        path = self.root / POSE_DIR / f"{frame_id}.txt"
+        path = self._frame_file(POSE_DIR, frame_id, ".txt")
         pose = read_matrix(path, (4, 4), "pose")
         return check_pose(pose, str(path)) if is_finite_pose(pose) else pose
 
     # -- images ---------------------------------------------------------------------------
+    def depth_path(self, frame_id: int) -> Path:
+        return self._frame_file(DEPTH_DIR, frame_id, ".png")
+
     def _read_depth_raw(self, frame_id: int) -> np.ndarray:
-        path = self.root / DEPTH_DIR / f"{frame_id}.png"
+        path = self.depth_path(frame_id)
         return read_single_channel(path, (np.uint16,), "depth (uint16 millimetres)")
 
     def _check_size(self, image: np.ndarray, expected: Size, path: Path, what: str) -> None:
@@ -182,7 +225,7 @@ class Scene:
         return self._color_files.get(frame_id) or self.root / COLOR_DIR / f"{frame_id}.jpg"
 
     def gt_path(self, frame_id: int) -> Path:
-        return self.root / LABEL_DIR / f"{frame_id}.png"
+        return self._frame_file(LABEL_DIR, frame_id, ".png")
 
     def read_rgb(self, frame_id: int) -> np.ndarray:
         path = self.color_path(frame_id)
@@ -192,14 +235,24 @@ class Scene:
             return rgb
         return cv2.resize(rgb, self.working_size, interpolation=cv2.INTER_AREA)
 
-    def read_depth(self, frame_id: int) -> np.ndarray:
-        """Depth in metres at the working size (in the colour camera when registered)."""
+    def read_depth_native(self, frame_id: int) -> np.ndarray:
+        """Depth in metres as stored: the depth camera's own size and intrinsics."""
         raw = self._read_depth_raw(frame_id)
-        self._check_size(raw, self.depth_size, self.root / DEPTH_DIR / f"{frame_id}.png", "depth")
-        depth = raw.astype(np.float32) / DEPTH_SHIFT
+        self._check_size(raw, self.depth_size, self.depth_path(frame_id), "depth")
+        return raw.astype(np.float32) / DEPTH_SHIFT
+
+    def read_depth(self, frame_id: int) -> np.ndarray:
+        """Depth in metres at the working size (in the colour camera when registered).
+
+        Unregistered depth stays in the depth camera, whose pose is ``pose @ depth_to_color``
+        when the scene has extrinsics.
+        """
+        depth = self.read_depth_native(frame_id)
         if self.register_depth:
-            K_src = self.K_depth_native
-            return warp_to_intrinsics(depth, K_src, self.K_color, self.working_size, nearest=True)
+            K_src, K_dst, size = self.K_depth_native, self.K_color, self.working_size
+            if self.depth_to_color is not None:
+                return register_depth(depth, K_src, K_dst, size, self.depth_to_color)
+            return warp_to_intrinsics(depth, K_src, K_dst, size, nearest=True)
         if self.working_size == self.depth_size:
             return depth
         return cv2.resize(depth, self.working_size, interpolation=cv2.INTER_NEAREST)
@@ -258,8 +311,11 @@ class SceneWriter:
     """Write frames into the ScanNet layout, each file atomically.
 
     Intrinsics are written with the first frame; later frames must share them. GT labels are
-    written as NYU40 ids and ``mapsam.json`` says so, with any extra ``meta`` the caller gives.
-    Colour goes to JPEG like ScanNet (``color_ext="png"`` for a lossless copy).
+    written as NYU40 ids (``label_space="scannet"``: raw uint16 ScanNet ids, kept as they are)
+    and ``mapsam.json`` says which, with any extra ``meta`` the caller gives. Colour goes to
+    JPEG like ScanNet (``color_ext="png"`` for a lossless copy). ``depth_to_color`` (4x4,
+    depth-camera to colour-camera coordinates) is written as ScanNet's extrinsics when the
+    cameras do not share a centre; poses are then the colour camera's.
     """
 
     def __init__(
@@ -268,14 +324,23 @@ class SceneWriter:
         meta: dict[str, Any] | None = None,
         color_ext: str = "jpg",
         jpeg_quality: int = 95,
+        depth_to_color: np.ndarray | None = None,
+        label_space: str = "nyu40",
     ) -> None:
         if color_ext not in ("jpg", "png"):
             raise InputError(f"color_ext must be 'jpg' or 'png', got {color_ext!r}")
+        if label_space not in LABEL_SPACES:
+            raise InputError(f"label_space must be one of {LABEL_SPACES}, got {label_space!r}")
         self.root = Path(root)
         self.color_ext = color_ext
         self.jpeg_quality = jpeg_quality
+        self.label_space = label_space
         self._K: tuple[np.ndarray, np.ndarray] | None = None
-        write_json(self.root / META_FILE, {"label_space": "nyu40", **(meta or {})})
+        write_json(self.root / META_FILE, {**(meta or {}), "label_space": label_space})
+        if depth_to_color is not None:
+            offset = check_pose(depth_to_color, "depth-to-colour extrinsic")
+            write_matrix(self.root / EXTRINSIC_COLOR, np.eye(4))
+            write_matrix(self.root / EXTRINSIC_DEPTH, offset)
 
     def write(self, frame: Frame) -> None:
         if self._K is None:
@@ -296,5 +361,10 @@ class SceneWriter:
         write_image(self.root / DEPTH_DIR / f"{i}.png", mm.astype(np.uint16))
         write_matrix(self.root / POSE_DIR / f"{i}.txt", frame.pose)
         if frame.gt is not None:
-            gt = nyu40.check_label_image(frame.gt, f"frame {i} GT")
+            if self.label_space == "nyu40":
+                gt = nyu40.check_label_image(frame.gt, f"frame {i} GT")
+            elif frame.gt.dtype != np.uint16 or frame.gt.ndim != 2:
+                raise InputError(f"frame {i}: raw ScanNet labels must be HxW uint16")
+            else:
+                gt = frame.gt
             write_image(self.root / LABEL_DIR / f"{i}.png", gt)

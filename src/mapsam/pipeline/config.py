@@ -30,6 +30,11 @@ class NetworkConfig:
     checkpoint: Path | None = option(
         None, "DeepLabV3 checkpoint (mapsam, torchvision or Lightning)"
     )
+    labels_from: Path | None = option(
+        None,
+        "reuse the labels of an earlier `mapsam segment`: its --out folder, or a folder of one "
+        "such folder per scene (the network is then not run; no checkpoint needed)",
+    )
     batch_size: int = option(8, "frames per forward pass")
     fp16: bool = option(False, "half precision inference (CUDA only)")
     device: str = option("auto", "torch device: auto (CUDA when present), cpu, cuda, cuda:1")

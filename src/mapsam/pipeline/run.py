@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import statistics
 import sys
 import time
@@ -20,6 +21,7 @@ from mapsam.io import write_json
 from mapsam.pipeline import stages
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE, SceneRun
+from mapsam.pipeline.reused_labels import reused_labels
 from mapsam.pipeline.stage_dir import StageDir
 from mapsam.refinement.config import preset_string
 
@@ -38,7 +40,7 @@ class Models:
 
     segmenter: Any
     sam: Any
-    checkpoint_sha256: str
+    checkpoint_sha256: str | None
 
     @classmethod
     def load(cls, cfg: RunConfig) -> Models:
@@ -46,6 +48,8 @@ class Models:
         from mapsam.segmentation.inference import Segmenter
 
         net = cfg.network
+        if net.labels_from is not None and net.checkpoint is None:
+            return cls(None, build_segmenter(cfg.sam), None)
         if net.checkpoint is None:
             raise InputError("no DeepLab checkpoint given (--checkpoint CKPT)")
         path = Path(net.checkpoint)
@@ -83,10 +87,14 @@ def run_scene(
     device = pick_device(cfg.network.device)
 
     base = {"scene": str(scene.root.resolve()), "size": list(scene.working_size)}
-    seg = StageDir(
-        out.deeplab, {**base, "checkpoint": models.checkpoint_sha256, "fp16": cfg.network.fp16}
-    )
-    timings = {"segment": stages.segment(scene, segment_ids, seg, models.segmenter)}
+    if cfg.network.labels_from is not None:
+        seg = reused_labels(cfg.network.labels_from, scene, segment_ids)
+        timings: dict[str, Any] = {"segment": {"reused": str(seg.path), "frames_computed": 0}}
+    else:
+        seg = StageDir(
+            out.deeplab, {**base, "checkpoint": models.checkpoint_sha256, "fp16": cfg.network.fp16}
+        )
+        timings = {"segment": stages.segment(scene, segment_ids, seg, models.segmenter)}
     voxel = cfg.map.voxel_size
     mapped = StageDir(
         out.map(voxel), {"labels": seg.key, "map": to_dict(cfg.map), "frames": integrate_ids}
@@ -139,7 +147,7 @@ def run_scene(
         "sam_size": format_size(sam_size),
         "timings": timings,
         "dirs": {
-            name: str(stage.path.relative_to(run_root))
+            name: os.path.relpath(stage.path, run_root)
             for name, stage in (("deeplab", seg), ("pseudo", pseudo), ("refined", refined))
         },
     }

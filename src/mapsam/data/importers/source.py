@@ -1,0 +1,154 @@
+"""What every importer hands over (:class:`ImportSource`) and how it becomes a scene.
+
+A source lists its frame ids and loads one frame on demand, so that ``--every`` and
+``--limit`` cost nothing for the frames they drop. The scene is written into a hidden folder
+beside ``--out`` and renamed into place when complete: a failed import (a corrupt file halfway
+through) leaves no half scene that a later command would read as a whole one.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from mapsam.camera import check_intrinsics, check_pose
+from mapsam.config import option
+from mapsam.data.frame import Frame
+from mapsam.data.scannet import SceneWriter, read_intrinsics
+from mapsam.errors import InputError
+from mapsam.io import read_single_channel
+from mapsam.progress import progress
+
+
+@dataclass
+class ImportOptions:
+    """Flags every format takes."""
+
+    every: int = option(1, "take every k-th frame of the recording")
+    limit: int = option(0, "write at most this many frames (0: all)")
+    depth_scale: float = option(
+        0.0,
+        "raw depth units per metre (0: the format's own: 1000 for millimetres, TUM 5000, "
+        "a .sens file's header)",
+    )
+    color_ext: Literal["jpg", "png"] = option(
+        "jpg", "colour image format: jpg like ScanNet, or png lossless"
+    )
+
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise InputError(f"--every must be >= 1, got {self.every}")
+        if self.limit < 0:
+            raise InputError(f"--limit must be >= 0, got {self.limit}")
+        if not self.depth_scale >= 0:
+            raise InputError(f"--depth-scale must be >= 0, got {self.depth_scale}")
+
+    def scale(self, native: float) -> float:
+        """The depth scale to use: the flag's when given, else the format's ``native`` one."""
+        return self.depth_scale or native
+
+
+@dataclass
+class ImportSource:
+    """A recording ready to be written: its frames (loaded lazily) and its cameras' layout."""
+
+    format: str
+    path: Path
+    frame_ids: list[int]
+    load: Callable[[int], Frame]
+    depth_scale: float
+    depth_to_color: np.ndarray | None = None
+    label_space: str = "nyu40"
+    info: dict[str, Any] = field(default_factory=dict)
+    """Format-specific facts for the summary and ``mapsam.json`` (counts, camera origin...)."""
+
+
+def parse_intrinsics(text: str, what: str) -> np.ndarray:
+    """``fx fy cx cy``, nine numbers (a row-major 3x3), or a 3x3 / 4x4 text file -> 3x3 K."""
+    if Path(text).is_file():
+        return read_intrinsics(Path(text), what)
+    try:
+        values = np.array(text.replace(",", " ").split(), dtype=np.float64)
+    except ValueError:
+        raise InputError(f"{what} {text!r}: not numbers and not a file") from None
+    if values.size == 4:
+        fx, fy, cx, cy = values
+        return check_intrinsics(np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), what)
+    if values.size == 9:
+        return check_intrinsics(values.reshape(3, 3), what)
+    raise InputError(f"{what} {text!r}: expected fx fy cx cy, 9 numbers (3x3) or a file")
+
+
+def parse_extrinsic(text: str, what: str) -> np.ndarray | None:
+    """Empty -> None; ``x y z qx qy qz qw``, 16 numbers or a 4x4 text file -> checked 4x4."""
+    if not text.strip():
+        return None
+    if Path(text).is_file():
+        values = np.array(Path(text).read_text().split(), dtype=np.float64)
+        if values.size != 16:
+            raise InputError(f"{text}: {what} must hold 4x4 numbers, found {values.size}")
+        return check_pose(values.reshape(4, 4), f"{text}: {what}")
+    from mapsam.data.rosbag.poses import parse_extrinsic as parse_numbers
+
+    return parse_numbers(text)
+
+
+def read_depth(path: Path, scale: float, invalid: int | None = None) -> np.ndarray:
+    """A uint16 depth PNG as float32 metres; ``invalid`` (e.g. 65535) and 0 mean no depth."""
+    raw = read_single_channel(path, (np.uint16,), "depth (uint16)")
+    depth = raw.astype(np.float32) / np.float32(scale)
+    if invalid is not None:
+        depth[raw == invalid] = 0
+    return depth
+
+
+def scene_exists(out: Path) -> bool:
+    return out.exists() and (not out.is_dir() or any(out.iterdir()))
+
+
+def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> dict[str, Any]:
+    """Write the frames ``opts`` selects; returns the summary also saved in ``mapsam.json``."""
+    out = Path(out)
+    if scene_exists(out):
+        raise InputError(f"{out}: already exists and is not empty; choose another --out")
+    ids = source.frame_ids[:: opts.every]
+    ids = ids[: opts.limit] if opts.limit else ids
+    if not ids:
+        raise InputError(f"{source.path}: no frames to import")
+    summary = {
+        "format": source.format,
+        "source": str(source.path),
+        "frames_in_source": len(source.frame_ids),
+        "every": opts.every,
+        "limit": opts.limit,
+        "frames_written": len(ids),
+        "depth_scale": source.depth_scale,
+        "depth_to_color": None if source.depth_to_color is None else source.depth_to_color.tolist(),
+        **source.info,
+    }
+    staging = out.parent / f".{out.name}.importing"
+    if staging.exists():
+        shutil.rmtree(staging)
+    try:
+        writer = SceneWriter(
+            staging,
+            meta={"source": summary},
+            color_ext=opts.color_ext,
+            depth_to_color=source.depth_to_color,
+            label_space=source.label_space,
+        )
+        for i in progress(ids, f"import {source.format}"):
+            writer.write(source.load(i))
+        if out.is_dir():
+            out.rmdir()
+        os.replace(staging, out)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging)
+    return {"scene": str(out), **summary}
