@@ -90,3 +90,22 @@ def test_intrinsics_check():
     assert camera.check_intrinsics(np.eye(4) * 2).shape == (3, 3)
     with pytest.raises(InputError, match="focal"):
         camera.check_intrinsics(np.zeros((3, 3)), "intrinsic_color.txt")
+
+
+def test_register_depth_moves_a_plane_by_the_rig_offset():
+    size = (64, 48)
+    depth = np.full((48, 64), 2.0, np.float32)  # a wall 2 m in front of the depth camera
+    sideways = np.eye(4)
+    sideways[0, 3] = 0.1  # the point moves +x in colour coordinates: the image shifts right
+    out = camera.register_depth(depth, K, K, size, sideways)
+    shift = round(K[0, 0] * 0.1 / 2.0)  # 5 px
+    assert np.allclose(out[:, shift + 1 :], 2.0) and (out[:, :shift] == 0).all()
+    # a lower-resolution colour camera at the same place sees the wall unchanged
+    half = camera.scale_intrinsics(K, size, (32, 24))
+    assert np.allclose(camera.register_depth(depth, K, half, (32, 24), np.eye(4)), 2.0)
+    # the nearest surface wins where two land on one pixel: a near left half (shifted 10 px)
+    # covers the first columns of the far right half (shifted 5 px)
+    step = depth.copy()
+    step[:, :32] = 1.0
+    out = camera.register_depth(step, K, K, size, sideways)
+    assert (out[:, 37:42] == 1.0).all() and (out[:, 43:] == 2.0).all()

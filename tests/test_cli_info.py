@@ -20,3 +20,25 @@ def test_info_json_and_text(tmp_path, capsys):
 def test_info_bad_scene_is_a_clear_error(tmp_path, capsys):
     assert main(["info", str(tmp_path / "missing")]) == 2
     assert "missing: scene folder not found" in capsys.readouterr().err
+
+
+def test_help_and_version_start_without_torch():
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys\nfrom mapsam.cli import main\n"
+        "for argv in (['--version'], ['--help'], ['import', 'tum', '--help']):\n"
+        "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+        "print('torch loaded' if 'torch' in sys.modules else 'no torch')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().endswith("no torch") and "mapsam 0.1.0" in out.stdout
+
+
+def test_every_command_registers():
+    from mapsam.cli import COMMANDS, build_parser
+
+    parser = build_parser("*")
+    sub = next(a for a in parser._actions if a.dest == "command")
+    assert list(sub.choices) == list(COMMANDS)

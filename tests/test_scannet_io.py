@@ -1,3 +1,5 @@
+import shutil
+
 import numpy as np
 import pytest
 
@@ -148,3 +150,41 @@ def test_writer_rejects_changing_intrinsics(tmp_path):
     f = frames[0]
     with pytest.raises(InputError, match="intrinsics differ"):
         w.write(Frame(1, f.rgb, f.depth, f.pose, f.K_color * 2, f.K_depth, f.gt))
+
+
+def test_zero_padded_names_and_3x3_intrinsics_read_and_map(tmp_path, capsys):
+    """A scene written by hand the way other tools name files (color/000000.jpg)."""
+    from mapsam.cli import main
+    from mapsam.io import write_matrix
+
+    written = write_tiny_scene(tmp_path / "plain", n=3)
+    root = tmp_path / "padded"
+    for sub, ext in (
+        ("color", ".png"),
+        ("depth", ".png"),
+        ("pose", ".txt"),
+        ("label-filt", ".png"),
+    ):
+        (root / sub).mkdir(parents=True)
+        for i in range(3):
+            (tmp_path / "plain" / sub / f"{i}{ext}").rename(root / sub / f"{i:06d}{ext}")
+    (tmp_path / "plain" / META_FILE).rename(root / META_FILE)
+    write_matrix(root / "intrinsic" / "intrinsic_color.txt", written[0].K_color)  # 3x3
+    write_matrix(root / INTRINSIC_DEPTH, written[0].K_depth)
+    scene = Scene(root, size=None)
+    assert scene.frame_ids == [0, 1, 2]
+    assert np.array_equal(scene.read_pose(2), written[2].pose)
+    assert np.array_equal(scene.K_color_native, written[0].K_color)
+    assert np.array_equal(scene[1].gt, written[1].gt) and scene.gt_path(1).name == "000001.png"
+    assert (
+        main(["map", str(root), "--out", str(tmp_path / "m.npz"), "--no-mesh", "--voxel", "0.2"])
+        == 0
+    )
+    assert "3 frames integrated" in capsys.readouterr().out
+
+
+def test_two_colour_files_for_one_frame_id_are_refused(tmp_path):
+    write_tiny_scene(tmp_path / "s", n=2)
+    shutil.copy(tmp_path / "s" / "color" / "0.png", tmp_path / "s" / "color" / "000.png")
+    with pytest.raises(InputError, match="frame 0 already has"):
+        Scene(tmp_path / "s")
