@@ -139,3 +139,31 @@ def test_missing_checkpoint_or_model_stops_before_any_work(tiny_inputs, tmp_path
     with pytest.raises(InputError, match="scene folder not found"):
         run_pipeline([tmp_path / "missing"], tmp_path / "c", config(ckpt))
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_labels_from_an_earlier_segment_replace_the_network(
+    clean_run, tiny_inputs, tmp_path, monkeypatch
+):
+    """`run --labels-from DIR`: DeepLab labels of `mapsam segment` are reused, not recomputed."""
+    scene, _ = tiny_inputs
+    run, result = clean_run
+    labels = tmp_path / "labels"
+    shutil.copytree(SceneRun(run, scene.name).deeplab, labels / scene.name)
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the network ran")
+
+    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.from_checkpoint", fail)
+    cfg = config(None)
+    cfg.network.labels_from = labels
+    reused = run_pipeline([scene], tmp_path / "run", cfg)["scenes"][scene.name]
+    expected = result["scenes"][scene.name]["evaluation"]
+    for source in ("deeplab", "pseudo"):
+        assert reused["evaluation"][source]["miou"] == expected[source]["miou"]
+    assert reused["timings"]["segment"]["frames_computed"] == 0
+    assert not SceneRun(tmp_path / "run", scene.name).deeplab.exists()
+
+    missing = sorted((labels / scene.name).glob("*.png"))[-1]
+    missing.unlink()
+    with pytest.raises(InputError, match=f"{missing}: label image not found"):
+        run_pipeline([scene], tmp_path / "run", cfg)
