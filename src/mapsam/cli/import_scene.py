@@ -54,6 +54,11 @@ def run(args: argparse.Namespace) -> int:
             f"frames from {summary['source']} ({summary['format']}, depth scale "
             f"{summary['depth_scale']:g} per metre)"
         )
+        skipped = {k: v for k, v in summary.items() if k.startswith("skipped_") and v}
+        if skipped:
+            print(
+                "skipped: " + ", ".join(f"{v} {k[len('skipped_') :]}" for k, v in skipped.items())
+            )
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     return 0
