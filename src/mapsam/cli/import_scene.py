@@ -21,7 +21,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     formats = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
     for name, module_name in FORMATS.items():
         module = importlib.import_module(module_name)
-        fp = formats.add_parser(name, help=module.HELP, description=module.__doc__)
+        fp = formats.add_parser(
+            name,
+            help=module.HELP,
+            description=module.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
         fp.add_argument("src", help="the recording (file or folder)")
         fp.add_argument("--out", required=True, help="scene folder to write (absent or empty)")
         fp.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -336,7 +336,7 @@ class SceneWriter:
         self.jpeg_quality = jpeg_quality
         self.label_space = label_space
         self._K: tuple[np.ndarray, np.ndarray] | None = None
-        write_json(self.root / META_FILE, {**(meta or {}), "label_space": label_space})
+        write_json(self.root / META_FILE, {"label_space": label_space, **(meta or {})})
         if depth_to_color is not None:
             offset = check_pose(depth_to_color, "depth-to-colour extrinsic")
             write_matrix(self.root / EXTRINSIC_COLOR, np.eye(4))
