@@ -7,13 +7,15 @@ import argparse
 from mapsam.cli.common import add_scene_arguments, print_json
 from mapsam.cli.segment import add_checkpoint_arguments
 
+HELP = "score a DeepLabV3 checkpoint on scenes with GT, per domain (the domain-shift table)"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.segmentation.scoring import GROUPINGS
 
     p = sub.add_parser(
         "evaluate",
-        help="score a DeepLabV3 checkpoint on scenes with GT, per domain (the domain-shift table)",
+        help=HELP,
         description="One confusion matrix per group of scenes over every valid frame; mIoU over "
         "each group's classes and over the classes shared by all groups, and the drop from the "
         "source group.",
