@@ -262,3 +262,84 @@ def test_without_labels_from_each_scene_is_labelled_by_the_pipeline(inputs, tmp_
     stage = json.loads((tmp_path / "run/labels/target-A_1/deeplab/stage.json").read_text())
     seg0 = json.loads((tmp_path / "run/labels/target-A_0/deeplab/stage.json").read_text())
     assert stage["params"]["checkpoint"] != seg0["params"]["checkpoint"]
+
+
+# -- independent mode and batch norm per domain -------------------------------------------------
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp_path):
+    from mapsam.adaptation.sequence import MODELS_DIR
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run)
+    cfg.mode = "independent"
+    both = adapt_sequence(scenes, ckpt, tmp_path / "both", cfg, [source], [source])
+    alone = adapt_sequence(scenes[1:], ckpt, tmp_path / "alone", cfg, [source], [source])
+    # The second scene's model is what training on it alone from the source gives.
+    second = load_checkpoint(tmp_path / "both" / MODELS_DIR / "target_1.pt")
+    only = load_checkpoint(tmp_path / "alone" / MODELS_DIR / "target_1.pt")
+    assert _same_weights(second.model.state_dict(), only.model.state_dict())
+    first = load_checkpoint(tmp_path / "both" / MODELS_DIR / "target_0.pt")
+    assert not _same_weights(first.model.state_dict(), second.model.state_dict())
+    assert all(s["replay_frames"] == 0 for s in both["steps"]), "no replay: the thesis code"
+    assert both["steps"][1]["before"] == both["baseline"]["scenes"]["target_1"]
+    assert both["steps"][1]["after"] == alone["steps"][0]["after"]
+    assert "final" not in both and "source_val_change" in both["summary"]
+    assert both["summary"]["mean_teacher_margin"] == pytest.approx(
+        np.mean([s["label_miou"] - s["before"] for s in both["steps"]])
+    )
+
+
+def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_path, capsys):
+    from mapsam.adaptation.sequence import MODEL_FILE
+    from mapsam.segmentation.bn_domains import bn_state
+    from mapsam.segmentation.inference import Segmenter
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run)
+    rec = adapt_sequence(scenes, ckpt, tmp_path / "run", cfg, [source], [source])
+    adapted = load_checkpoint(tmp_path / "run" / MODEL_FILE)
+    assert set(adapted.bn_domains) == {"target_0", "target_1"}
+    # The model's own statistics are still the source's; the adapted ones differ from them.
+    own, original = bn_state(adapted.model), bn_state(load_checkpoint(ckpt).model)
+    assert all(torch.equal(own[k], original[k]) for k in own)
+    stats = adapted.bn_domains["target_0"]
+    assert any(not torch.equal(stats[k], own[k]) for k in own if k.endswith("running_mean"))
+    # Scoring a target scene picks its statistics; "source" forces the model's own.
+    scene = Scene(scenes[0], size=SIZE)
+    rgb = np.stack([scene.read_rgb(i) for i in scene.frame_ids[:4]])
+    auto = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains)
+    plain = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
+    by_name = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="target_0")
+    assert auto.domain_for(scene) == "target_0" and plain.domain_for(scene) == "source"
+    assert torch.equal(auto.predict(rgb, scene).probs, by_name.predict(rgb).probs)
+    assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
+    assert torch.equal(plain.predict(rgb).probs, auto.predict(rgb).probs), "no scene: source"
+    assert rec["final"]["source_val"] is not None
+    # An unknown domain is refused before any work, naming the known ones.
+    with pytest.raises(InputError, match="no batch-norm statistics for domain 'kitchen'"):
+        Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="kitchen")
+    args = ["segment", str(scenes[0]), "--checkpoint", str(tmp_path / "run" / MODEL_FILE),
+            "--size", "64x48", "--out", str(tmp_path / "labels")]  # fmt: skip
+    assert main([*args, "--bn-domain", "kitchen"]) == 2
+    assert "known: source, target_0, target_1" in capsys.readouterr().err
+    assert main([*args, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["bn_domain"] == "target_0"
+
+
+def test_frozen_batch_norm_keeps_the_source_statistics(inputs, tmp_path):
+    from mapsam.adaptation.sequence import MODEL_FILE
+    from mapsam.segmentation.bn_domains import bn_state
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run)
+    cfg.bn = "frozen"
+    adapt_sequence(scenes[:1], ckpt, tmp_path / "run", cfg, [source], [source])
+    adapted = load_checkpoint(tmp_path / "run" / MODEL_FILE)
+    assert adapted.bn_domains == {}
+    own, original = bn_state(adapted.model), bn_state(load_checkpoint(ckpt).model)
+    assert all(torch.equal(own[k], original[k]) for k in own)

@@ -1,8 +1,9 @@
 """Settings of continual adaptation (``mapsam adapt``) and of the online loop (``mapsam online``).
 
-Defaults are the published ones (DESIGN.md, Liu et al.): Adam 1e-5, batch 4, a replay buffer
-of 100 frames spread evenly over earlier scenes plus 10% of the source set, mixed 1:1 with the
-current scene's frames, and source training's augmentation.
+Defaults are the published ones: the thesis code's fine-tuning (Adam 1e-5, batch 4, 10 epochs,
+no schedule, no weight decay) and, for the sequential mode, Liu et al.'s replay (a buffer of 100
+frames spread evenly over earlier scenes plus 10% of the source set, mixed 1:1 with the current
+scene's frames), with source training's augmentation.
 """
 
 from __future__ import annotations
@@ -23,8 +24,13 @@ from mapsam.segmentation.config import AugmentConfig, TrainConfig
 LabelSource = Literal["refined", "pseudo"]
 
 
+AdaptMode = Literal["sequential", "independent"]
+BNMode = Literal["domain", "adapt", "frozen"]
+
+
 def _adapt_train() -> TrainConfig:
-    return TrainConfig(epochs=5, batch_size=4, lr=1e-5)
+    """The thesis code's fine-tuning: Adam 1e-5, batch 4, 10 epochs, no schedule, no decay."""
+    return TrainConfig(epochs=10, batch_size=4, lr=1e-5, weight_decay=0.0, poly_power=0.0)
 
 
 @dataclass
@@ -52,6 +58,17 @@ class ReplayConfig:
 class AdaptConfig:
     """Fine-tuning DeepLabV3 scene after scene on its own pseudo or refined labels."""
 
+    mode: AdaptMode = option(
+        "sequential",
+        "sequential: each scene starts from the weights adapted so far, with replay; "
+        "independent: each scene from the source checkpoint, no replay (the thesis code)",
+    )
+    bn: BNMode = option(
+        "domain",
+        "batch norm: domain = statistics adapted per domain and stored beside the source's, "
+        "picked by the scene at inference; adapt = one set that follows training; "
+        "frozen = the source statistics throughout",
+    )
     labels: LabelSource = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
         None,

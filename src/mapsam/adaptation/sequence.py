@@ -12,6 +12,7 @@ it stopped and ends with the same weights.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import sys
 import time
@@ -34,7 +35,14 @@ from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_json
 from mapsam.pipeline.layout import SceneRun
-from mapsam.segmentation.checkpoint import load_checkpoint
+from mapsam.segmentation.bn_domains import (
+    BNState,
+    apply_bn_state,
+    bn_state,
+    scene_domain,
+    using_bn,
+)
+from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 from mapsam.segmentation.dataset import (
     LabelledFrame,
     SegmentationDataset,
@@ -45,6 +53,10 @@ from mapsam.segmentation.inference import Segmenter, evaluate
 from mapsam.segmentation.train import fit
 
 METRICS_FILE = "adapt.json"
+MODEL_FILE = "model.pt"
+"""The sequential run's final network, with batch-norm statistics per domain."""
+MODELS_DIR = "models"
+"""The independent run's networks, one per scene."""
 FIGURE_FILE = "adapt.png"
 LABELS_DIR = "labels"
 """Inside the adaptation run: the pipeline run that labels scenes when no --labels-from is given."""
@@ -76,11 +88,18 @@ def checkpoint_path(root: Path, position: int, scene_name: str) -> Path:
     return root / "checkpoints" / f"{position:02d}_{scene_name}.pt"
 
 
-def score(model: nn.Module, samples: Sequence[LabelledFrame], device: torch.device) -> float | None:
-    """mIoU (%) of the model on GT-labelled samples; None when there are none."""
+def score(
+    model: nn.Module,
+    samples: Sequence[LabelledFrame],
+    device: torch.device,
+    bn: BNState | None = None,
+) -> float | None:
+    """mIoU (%) of the model (with batch-norm statistics ``bn``, default its own) on
+    GT-labelled samples; None when there are none."""
     if not samples:
         return None
-    return 100 * evaluate(Segmenter(model, device, batch_size=4), samples).miou
+    with using_bn(model, bn):
+        return 100 * evaluate(Segmenter(model, device, batch_size=4), samples).miou
 
 
 def score_labels(samples: Sequence[LabelledFrame]) -> float | None:
@@ -160,14 +179,26 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
         "mean_before": _mean([s["before"] for s in steps]),
         "mean_after": _mean([s["after"] for s in steps]),
         "mean_gain": _mean(gains),
+        "mean_label_miou": _mean([s["label_miou"] for s in steps]),
+        "mean_teacher_margin": _mean(
+            [
+                s["label_miou"] - s["before"]
+                for s in steps
+                if s["label_miou"] is not None and s["before"] is not None
+            ]
+        ),
     }
+    base = record["baseline"]["source_val"]
+    independent = [s["source_val_after"] for s in steps if s.get("source_val_after") is not None]
+    if independent and base is not None:
+        out["source_val_change"] = _mean(independent) - base
     final = record.get("final")
     if final:
         out["mean_final"] = _mean(list(final["scenes"].values()))
         out["forgetting"] = _mean(
             [s["after"] - final["scenes"][s["scene"]] for s in steps[:-1] if s["after"] is not None]
         )
-        base, now = record["baseline"]["source_val"], final["source_val"]
+        now = final["source_val"]
         out["source_val_change"] = now - base if base is not None and now is not None else None
     return out
 
@@ -201,6 +232,11 @@ def adapt_sequence(
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(checkpoint, device=device)
     model = ckpt.model
+    source_weights = {k: v.clone() for k, v in model.state_dict().items()}
+    source_bn = bn_state(model)
+    domain_bn: dict[str, BNState] = {}
+    train_cfg = dataclasses.replace(cfg.train, freeze_bn=cfg.bn == "frozen")
+    replay_cfg = cfg.replay if cfg.mode == "sequential" else dataclasses.replace(cfg.replay, mix=0)
     source_train = recorded_scenes(source_train, ckpt.config, "scenes")
     source_val = recorded_scenes(source_val, ckpt.config, "val_scenes")
     sources = [read(d) for d in source_train]
@@ -225,21 +261,29 @@ def adapt_sequence(
     weights = Path(checkpoint)
     for k, scene in enumerate(scenes):
         start = time.perf_counter()
+        domain = scene_domain(scene)
+        if cfg.mode == "independent":
+            model.load_state_dict(source_weights)
+            weights = Path(checkpoint)
+        if cfg.bn == "domain":  # train from this domain's statistics so far
+            apply_bn_state(model, domain_bn.get(domain, source_bn))
         if labeller is not None:
             label_dir = labeller(scene.root, model, weights)
         else:
             label_dir = labels_from_run(cfg.labels_from, scene.name, cfg.labels)
         split = split_scene(scene, label_dir)
-        if len(split.train) < cfg.train.batch_size:
+        if len(split.train) < train_cfg.batch_size:
             raise InputError(
                 f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
                 f"(frames before the validation part); adapting needs at least "
-                f"{cfg.train.batch_size} (the batch size)"
+                f"{train_cfg.batch_size} (the batch size)"
             )
         current = scene_frames(scene, split.train, label_dir)
-        pool = replay_pool(earlier, source_frames, cfg.replay)
-        dataset = SegmentationDataset(current + pool, cfg.augment, seed=cfg.train.seed)
-        plan = mixed_plan(len(current), len(pool), cfg.replay.mix, cfg.train.seed, k)
+        pool = replay_pool(earlier, source_frames, replay_cfg)
+        dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed)
+        # Independent scenes train as if each came first: same order as adapting it alone.
+        order_seed = k if cfg.mode == "sequential" else 0
+        plan = mixed_plan(len(current), len(pool), replay_cfg.mix, train_cfg.seed, order_seed)
         before = score(model, val_sets[scene.name], device)
         target = checkpoint_path(root, k, scene.name)
         run_record = {
@@ -251,8 +295,12 @@ def adapt_sequence(
             "replay_frames": len(pool),
         }
         result = fit(
-            model, dataset, cfg.train, ckpt.backbone, target, plan=plan, run_config=run_record
+            model, dataset, train_cfg, ckpt.backbone, target, plan=plan, run_config=run_record
         )
+        adapted_bn = None
+        if cfg.bn == "domain":  # keep the domain's statistics, give the model back the source's
+            adapted_bn = domain_bn[domain] = bn_state(model)
+            apply_bn_state(model, source_bn)
         step = {
             "scene": scene.name,
             "position": k,
@@ -261,13 +309,20 @@ def adapt_sequence(
             "replay_frames": len(pool),
             "val_frames": len(split.val),
             "label_miou": score_labels(current),
+            "domain": domain,
             "before": before,
-            "after": score(model, val_sets[scene.name], device),
+            "after": score(model, val_sets[scene.name], device, adapted_bn),
             "loss": [h["loss"] for h in result.history],
             "train_seconds": sum(h["train_seconds"] for h in result.history),
             "seconds": time.perf_counter() - start,
             "checkpoint": str(target.relative_to(root)),
         }
+        if cfg.mode == "independent":  # each scene's model is its own: score and keep it here
+            step["source_val_after"] = score(model, source_val_frames, device)
+            step["model"] = str(
+                save_model(root / MODELS_DIR / f"{scene.name}.pt", model, ckpt.backbone,
+                           run_record, {domain: adapted_bn} if adapted_bn else {}).relative_to(root)
+            )  # fmt: skip
         record["steps"].append(step)
         record["summary"] = summarize(record)
         write_json(root / METRICS_FILE, record)
@@ -275,10 +330,24 @@ def adapt_sequence(
             on_scene(step)
         earlier.append(current)
         weights = target
-    record["final"] = {
-        "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
-        "source_val": score(model, source_val_frames, device),
-    }
+    if cfg.mode == "sequential":
+        record["final"] = {
+            "scenes": {
+                s.name: score(model, val_sets[s.name], device, domain_bn.get(scene_domain(s)))
+                for s in scenes
+            },
+            "source_val": score(model, source_val_frames, device),
+        }
+        save_model(root / MODEL_FILE, model, ckpt.backbone, record["config"], domain_bn)
     record["summary"] = summarize(record)
     write_json(root / METRICS_FILE, record)
     return record
+
+
+def save_model(
+    path: Path, model: nn.Module, backbone: str, config: dict, domains: dict[str, BNState]
+) -> Path:
+    """The adapted network as ``segment``/``run``/``online`` take it: the model's own (source)
+    batch-norm statistics in its weights, the adapted ones per domain beside them."""
+    save_checkpoint(path, model, backbone, {"adapt": config}, bn_domains=domains)
+    return path

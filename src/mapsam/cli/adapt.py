@@ -37,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="source validation scenes, scored for forgetting (default: from the record)",
     )
-    add_arguments(p, AdaptConfig)
+    add_arguments(p, AdaptConfig, skip=("freeze_bn",))  # --bn frozen says it
     p.set_defaults(run=run)
 
 
@@ -51,8 +51,10 @@ def run(args: argparse.Namespace) -> int:
     cfg = from_args(AdaptConfig, args)
 
     def report(step: dict) -> None:
-        before, after = step["before"], step["after"]
+        before, after, teacher = step["before"], step["after"], step["label_miou"]
         scores = f"val mIoU {before:.1f} -> {after:.1f}" if after is not None else "no GT"
+        if teacher is not None:
+            scores += f" (labels {teacher:.1f})"
         print(
             f"{step['scene']}: {step['train_frames']} frames + {step['replay_frames']} replay, "
             f"{scores}, trained {step['train_seconds']:.0f} s",
@@ -67,11 +69,16 @@ def run(args: argparse.Namespace) -> int:
     write_bytes(out / FIGURE_FILE, adaptation_figure(runs))
     write_text(out / "adapt.md", adaptation_table(runs) + f"\n![adaptation]({FIGURE_FILE})\n")
     s = result["summary"]
-    print(
-        f"mean val mIoU: source model {s['mean_source_model']:.1f}, after adapting "
-        f"{s['mean_after']:.1f}, after the sequence {s['mean_final']:.1f}"
-        if s.get("mean_after") is not None
-        else "no scene has GT validation frames: nothing scored"
-    )
-    print(f"run folder: {out} ({METRICS_FILE}, {FIGURE_FILE}, adapt.md, checkpoints/)")
+    if s.get("mean_after") is None:
+        print("no scene has GT validation frames: nothing scored")
+    else:
+        final = f", after the sequence {s['mean_final']:.1f}" if "mean_final" in s else ""
+        change = s.get("source_val_change")
+        print(
+            f"mean val mIoU: source model {s['mean_source_model']:.1f}, after adapting "
+            f"{s['mean_after']:.1f}{final}"
+            + (f"; source validation {change:+.1f}" if change is not None else "")
+        )
+    models = "model.pt" if cfg.mode == "sequential" else "models/"
+    print(f"run folder: {out} ({METRICS_FILE}, {FIGURE_FILE}, adapt.md, {models}, checkpoints/)")
     return 0

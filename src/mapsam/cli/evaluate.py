@@ -44,7 +44,13 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.segmentation.scoring import format_table, score_groups
 
     ckpt = load_checkpoint(args.checkpoint, backbone=args.backbone, trusted=args.trust_checkpoint)
-    segmenter = Segmenter(ckpt.model, args.device, batch_size=args.batch_size)
+    segmenter = Segmenter(
+        ckpt.model,
+        args.device,
+        batch_size=args.batch_size,
+        bn_domains=ckpt.bn_domains,
+        domain=args.bn_domain,
+    )
     result = score_groups(
         segmenter, args.scenes, args.group_by, args.every, args.size, args.label_map
     )

@@ -31,6 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--size", type=parse_size, default=(320, 240), help="working resolution (default 320x240)"
     )
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument(
+        "--bn-domain",
+        default="auto",
+        help="batch-norm statistics of an adapted checkpoint to start from: auto (the scene's "
+        "domain when the checkpoint holds it, else the source's), source, or a domain name",
+    )
     add_arguments(p, OnlineRunConfig, skip=("epochs", "workers"))
     add_arguments(p, BagTopics)
     add_arguments(p, BagSync)
@@ -54,10 +60,12 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.config import OnlineRunConfig
     from mapsam.adaptation.online import OnlineLoop
     from mapsam.config import from_args, to_dict
+    from mapsam.data.scannet import Scene
     from mapsam.device import pick_device, seed_everything
     from mapsam.io import write_json
     from mapsam.progress import progress
     from mapsam.refinement.backends import build_segmenter
+    from mapsam.segmentation.bn_domains import apply_bn_state, pick_domain
     from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 
     run_cfg = from_args(OnlineRunConfig, args)
@@ -66,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(args.checkpoint, device=device)
+    scene = source if isinstance(source, Scene) else None
+    stats = pick_domain(ckpt.bn_domains, args.bn_domain, scene)
+    if stats is not None:  # the live model trains on from this domain's statistics
+        apply_bn_state(ckpt.model, stats)
     sam = build_segmenter(run_cfg.sam) if cfg.labels == "refined" else None
     loop = OnlineLoop(ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device)
     out = Path(args.out)

@@ -18,6 +18,12 @@ def add_checkpoint_arguments(parser: argparse.ArgumentParser) -> None:
         help="backbone of a plain state dict whose keys do not tell it (default: inferred)",
     )
     parser.add_argument(
+        "--bn-domain",
+        default="auto",
+        help="batch-norm statistics of an adapted checkpoint: auto (the scene's domain when "
+        "the checkpoint holds it, else the source's), source, or a domain name (default: auto)",
+    )
+    parser.add_argument(
         "--trust-checkpoint",
         action="store_true",
         help="allow checkpoints that hold pickled Python objects (only for files you trust)",
@@ -52,13 +58,16 @@ def run(args: argparse.Namespace) -> int:
 
     scene = Scene(args.scene, size=args.size, label_map=args.label_map)
     ckpt = load_checkpoint(args.checkpoint, backbone=args.backbone, trusted=args.trust_checkpoint)
-    segmenter = Segmenter(ckpt.model, args.device, fp16=args.fp16, batch_size=args.batch_size)
+    segmenter = Segmenter(
+        ckpt.model, args.device, args.fp16, args.batch_size, ckpt.bn_domains, args.bn_domain
+    )
     frames = select_frames(scene, every=args.every, read_gt=False).frames
     record = {
         "checkpoint": str(ckpt.path),
         "backbone": ckpt.backbone,
         "working_size": format_size(scene.working_size),
         "every": args.every,
+        "bn_domain": segmenter.domain_for(scene),
     }
     summary = segment_scene(segmenter, scene, args.out, frames, record=record)
     if args.json:

@@ -36,6 +36,11 @@ class NetworkConfig:
         "such folder per scene (the network is then not run; no checkpoint needed)",
     )
     batch_size: int = option(8, "frames per forward pass")
+    bn_domain: str = option(
+        "auto",
+        "batch-norm statistics of an adapted checkpoint: auto (the scene's domain when the "
+        "checkpoint holds it, else the source's), source, or a domain name",
+    )
     fp16: bool = option(False, "half precision inference (CUDA only)")
     device: str = option("auto", "torch device: auto (CUDA when present), cpu, cuda, cuda:1")
 

@@ -53,7 +53,9 @@ class Models:
         if net.checkpoint is None:
             raise InputError("no DeepLab checkpoint given (--checkpoint CKPT)")
         path = Path(net.checkpoint)
-        segmenter = Segmenter.from_checkpoint(path, net.device, net.fp16, net.batch_size)
+        segmenter = Segmenter.from_checkpoint(
+            path, net.device, net.fp16, net.batch_size, domain=net.bn_domain
+        )
         return cls(segmenter, build_segmenter(cfg.sam), file_sha256(path))
 
 
@@ -92,7 +94,13 @@ def run_scene(
         timings: dict[str, Any] = {"segment": {"reused": str(seg.path), "frames_computed": 0}}
     else:
         seg = StageDir(
-            out.deeplab, {**base, "checkpoint": models.checkpoint_sha256, "fp16": cfg.network.fp16}
+            out.deeplab,
+            {
+                **base,
+                "checkpoint": models.checkpoint_sha256,
+                "fp16": cfg.network.fp16,
+                "bn_domain": models.segmenter.domain_for(scene),
+            },
         )
         timings = {"segment": stages.segment(scene, segment_ids, seg, models.segmenter)}
     voxel = cfg.map.voxel_size

@@ -60,6 +60,8 @@ class Checkpoint:
     config: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     train_state: dict[str, Any] | None = None
+    bn_domains: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
+    """Batch-norm statistics per adapted domain (see :mod:`mapsam.segmentation.bn_domains`)."""
 
 
 def save_checkpoint(
@@ -70,8 +72,10 @@ def save_checkpoint(
     metrics: Mapping[str, Any] | None = None,
     train_state: Mapping[str, Any] | None = None,
     half: bool = False,
+    bn_domains: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
 ) -> None:
-    """Write mapsam's format atomically; ``half`` stores float weights as float16 (half size)."""
+    """Write mapsam's format atomically; ``half`` stores float weights as float16 (half size).
+    ``bn_domains`` (kept in float32: a few kB) are batch-norm statistics per domain."""
     state = {
         k: v.detach().to("cpu", torch.float16 if half and v.is_floating_point() else None)
         for k, v in model.state_dict().items()
@@ -87,6 +91,10 @@ def save_checkpoint(
     }
     if train_state is not None:
         obj["train_state"] = dict(train_state)
+    if bn_domains:
+        obj["bn_domains"] = {
+            d: {k: v.detach().cpu() for k, v in state.items()} for d, state in bn_domains.items()
+        }
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
 
@@ -235,6 +243,12 @@ def load_checkpoint(
     check_classes(state, path, meta.get("classes"))
     model = build_model(name, pretrained=False)
     load_weights(model, state, path)
+    domains = dict(meta.get("bn_domains", {}))
+    own = model.state_dict()
+    for domain, stats in domains.items():
+        bad = [k for k, v in stats.items() if k not in own or own[k].shape != v.shape]
+        if bad:
+            raise InputError(f"{path}: batch-norm statistics of {domain!r} do not fit ({bad[0]!r})")
     return Checkpoint(
         model=model.to(device),
         backbone=name,
@@ -243,4 +257,5 @@ def load_checkpoint(
         config=dict(meta.get("config", {})),
         metrics=dict(meta.get("metrics", {})),
         train_state=meta.get("train_state"),
+        bn_domains=domains,
     )

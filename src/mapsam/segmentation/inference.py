@@ -8,6 +8,7 @@ the top class probability times 255), plus ``segment.json`` (run record, mIoU wh
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import write_json
 from mapsam.progress import progress
+from mapsam.segmentation.bn_domains import pick_domain, resolve_domain, using_bn
 from mapsam.segmentation.checkpoint import load_checkpoint
 from mapsam.segmentation.model import to_input
 
@@ -51,7 +53,9 @@ class Segmenter:
     """A model in eval mode on a device, run in batches; fp16 autocast optional on CUDA.
 
     The default batch of 4 is the fastest per frame on a 2-core CPU at 320x240 (batches of 8
-    run slower per frame there); a GPU takes more.
+    run slower per frame there); a GPU takes more. ``bn_domains`` are batch-norm statistics
+    per domain (:mod:`mapsam.segmentation.bn_domains`); ``domain`` picks one by name, or with
+    ``auto`` :meth:`predict_scene` uses the scene's own domain when one is held.
     """
 
     def __init__(
@@ -60,6 +64,8 @@ class Segmenter:
         device: torch.device | str = "auto",
         fp16: bool = False,
         batch_size: int = 4,
+        bn_domains: dict[str, dict[str, torch.Tensor]] | None = None,
+        domain: str = "auto",
     ) -> None:
         self.device = pick_device(device) if isinstance(device, str) else device
         if fp16 and self.device.type != "cuda":
@@ -69,6 +75,9 @@ class Segmenter:
         self.model = model.to(self.device).eval()
         self.fp16 = fp16
         self.batch_size = batch_size
+        self.bn_domains = dict(bn_domains or {})
+        self.domain = domain
+        pick_domain(self.bn_domains, domain)  # an unknown name fails here, before any work
 
     @classmethod
     def from_checkpoint(
@@ -79,22 +88,31 @@ class Segmenter:
         batch_size: int = 4,
         backbone: str | None = None,
         trusted: bool = False,
+        domain: str = "auto",
     ) -> Segmenter:
         ckpt = load_checkpoint(path, backbone=backbone, trusted=trusted)
-        return cls(ckpt.model, device, fp16, batch_size)
+        return cls(ckpt.model, device, fp16, batch_size, ckpt.bn_domains, domain)
+
+    def domain_for(self, scene: Scene | None) -> str:
+        """The batch-norm statistics used for ``scene`` (``source`` = the model's own)."""
+        return resolve_domain(self.bn_domains, self.domain, scene)
 
     @torch.inference_mode()
-    def predict(self, rgb: np.ndarray | Sequence[np.ndarray]) -> Prediction:
-        """Probabilities and labels of RGB uint8 images (N,H,W,3 or one H,W,3), batched."""
+    def predict(
+        self, rgb: np.ndarray | Sequence[np.ndarray], scene: Scene | None = None
+    ) -> Prediction:
+        """Probabilities and labels of RGB uint8 images (N,H,W,3 or one H,W,3), batched, with
+        the batch-norm statistics of ``domain`` (``auto``: of ``scene``'s domain, if held)."""
         images = np.asarray(rgb)
         if images.ndim == 3:
             images = images[None]
         probs = []
-        for start in range(0, len(images), self.batch_size):
-            x = to_input(images[start : start + self.batch_size], self.device)
-            with torch.autocast("cuda", torch.float16, enabled=self.fp16):
-                logits = self.model(x)["out"]
-            probs.append(logits.float().softmax(1))
+        with using_bn(self.model, pick_domain(self.bn_domains, self.domain, scene)):
+            for start in range(0, len(images), self.batch_size):
+                x = to_input(images[start : start + self.batch_size], self.device)
+                with torch.autocast("cuda", torch.float16, enabled=self.fp16):
+                    logits = self.model(x)["out"]
+                probs.append(logits.float().softmax(1))
         p = torch.cat(probs)
         return Prediction(p, nyu40.channel_to_class(p.argmax(1).cpu().numpy()))
 
@@ -105,7 +123,7 @@ class Segmenter:
         ids = list(scene.frame_ids if frame_ids is None else frame_ids)
         batches = [ids[i : i + self.batch_size] for i in range(0, len(ids), self.batch_size)]
         for batch in progress(batches, desc, total=len(batches), unit="batch"):
-            yield batch, self.predict(np.stack([scene.read_rgb(i) for i in batch]))
+            yield batch, self.predict(np.stack([scene.read_rgb(i) for i in batch]), scene)
 
 
 def evaluate(segmenter: Segmenter, samples: Sequence) -> ConfusionMatrix:
@@ -113,11 +131,14 @@ def evaluate(segmenter: Segmenter, samples: Sequence) -> ConfusionMatrix:
     from mapsam.segmentation.dataset import read_labels
 
     cm = ConfusionMatrix()
-    for start in range(0, len(samples), segmenter.batch_size):
-        batch = samples[start : start + segmenter.batch_size]
-        pred = segmenter.predict(np.stack([s.scene.read_rgb(s.frame_id) for s in batch]))
-        for labels, s in zip(pred.labels, batch, strict=True):
-            cm.update(labels, read_labels(s))
+    for _, run in itertools.groupby(samples, key=lambda s: s.scene):
+        frames = list(run)  # batches stay within a scene: its domain picks the statistics
+        for start in range(0, len(frames), segmenter.batch_size):
+            batch = frames[start : start + segmenter.batch_size]
+            rgb = np.stack([s.scene.read_rgb(s.frame_id) for s in batch])
+            pred = segmenter.predict(rgb, batch[0].scene)
+            for labels, s in zip(pred.labels, batch, strict=True):
+                cm.update(labels, read_labels(s))
     return cm
 
 
