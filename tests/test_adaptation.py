@@ -15,6 +15,7 @@ from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
 from mapsam.adaptation.sequence import METRICS_FILE, adapt_sequence, checkpoint_path
 from mapsam.cli import main
 from mapsam.data import Scene
+from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import write_labels
 from mapsam.errors import InputError
 from mapsam.io import write_json
@@ -84,10 +85,8 @@ def inputs(tmp_path_factory):
                 noisy = scene.read_gt(i).copy()
                 noisy[rng.random(noisy.shape) < (0.3 if name == "pseudo" else 0.1)] = 0
                 write_labels(folder, i, noisy)
-        write_json(
-            out.metrics,
-            {"dirs": {"pseudo": f"{scene.name}/pseudo", "refined": f"{scene.name}/refined"}},
-        )
+        dirs = {"pseudo": f"{scene.name}/pseudo", "refined": f"{scene.name}/refined"}
+        write_json(out.metrics, {"scene_id": scene_id(scene), "dirs": dirs})
     torch.manual_seed(0)
     ckpt = root / "source.pt"
     save_checkpoint(ckpt, build_model("mobilenet_v3_large", pretrained=False), "mobilenet_v3_large")
@@ -187,7 +186,10 @@ def test_bad_input_is_a_clear_error(inputs, tmp_path):
     run = SceneRun(labels_run, "target_few")
     for i in range(3):
         write_labels(run.root / "refined", i, Scene(few, size=SIZE).read_gt(i))
-    write_json(run.metrics, {"dirs": {"refined": "target_few/refined"}})
+    write_json(
+        run.metrics,
+        {"scene_id": scene_id(Scene(few)), "dirs": {"refined": "target_few/refined"}},
+    )
     with pytest.raises(InputError, match="target_few: 2 labelled training frames"):
         cfg = config(labels_run)
         cfg.train.batch_size = 4

@@ -83,6 +83,20 @@ def check_intrinsics(K: np.ndarray, what: str = "intrinsics") -> np.ndarray:
     return K
 
 
+def check_intrinsics_fit(K: np.ndarray, size: Size, what: str) -> np.ndarray:
+    """``K`` unless it was made for images of another size: its principal point must lie in the
+    middle half of a ``size`` image (a K for twice or half the size puts it near a corner or
+    outside, and would warp every pixel to the wrong ray)."""
+    w, h = size
+    cx, cy = K[0, 2], K[1, 2]
+    if abs(cx - (w - 1) / 2) > w / 4 or abs(cy - (h - 1) / 2) > h / 4:
+        raise InputError(
+            f"{what}: principal point ({cx:g}, {cy:g}) is far from the centre of the {w}x{h} "
+            "images it describes: the intrinsics are for images of another size"
+        )
+    return K
+
+
 def scale_intrinsics(K: Array, from_size: Size, to_size: Size) -> Array:
     """Intrinsics of an image resized from ``from_size`` to ``to_size`` (both (w, h)).
 

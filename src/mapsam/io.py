@@ -8,6 +8,7 @@ file that a resumed run would trust.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -25,20 +26,81 @@ os.umask(_UMASK)
 cv2.setNumThreads(1)  # frames are small; thread start-up costs more than it saves on 2 cores
 
 
+TEMP_PREFIX = ".mapsam-tmp-"
+"""Temporary files are ``.mapsam-tmp-<pid>.<name>.<random><suffix>``: the pid says whether the
+process that writes one is still alive, so a later run can remove those a kill left behind."""
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this machine."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # it exists, under another user
+    return True
+
+
+def output_error(path: Path, e: OSError) -> InputError:
+    """An OSError of writing as an InputError that names the path and says what is wrong."""
+    if isinstance(e, NotADirectoryError | FileExistsError):
+        return InputError(f"{path}: cannot write here: a file stands where a folder is expected")
+    return InputError(f"{path}: cannot write here ({e.strerror or e})")
+
+
+def make_dirs(folder: str | Path) -> Path:
+    """``mkdir -p`` whose failures (a file in the way, no permission) are InputErrors."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise output_error(folder, e) from None
+    return folder
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path to write to; it replaces ``path`` when the block succeeds."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    make_dirs(path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(
+            prefix=f"{TEMP_PREFIX}{os.getpid()}.{path.stem}.", suffix=path.suffix, dir=path.parent
+        )
+    except OSError as e:
+        raise output_error(path, e) from None
     os.close(fd)
     try:
         yield Path(tmp)
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
-        os.replace(tmp, path)
+        try:
+            os.replace(tmp, path)
+        except OSError as e:
+            raise output_error(path, e) from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def remove_stale_temporaries(folder: str | Path, recursive: bool = True) -> list[Path]:
+    """Delete, in ``folder`` (and its sub-folders), the temporary files of processes that no
+    longer run (killed mid-write); returns what was removed. Live processes' files stay."""
+    removed = []
+    for root, dirs, files in os.walk(folder):
+        if not recursive:
+            dirs.clear()
+        for name in files:
+            if not name.startswith(TEMP_PREFIX):
+                continue
+            pid = name[len(TEMP_PREFIX) :].split(".", 1)[0]
+            if pid.isdigit() and not pid_alive(int(pid)):
+                path = Path(root, name)
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
 
 
 def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
@@ -120,6 +182,15 @@ def write_text(path: str | Path, text: str) -> None:
 def write_json(path: str | Path, obj: Any) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a file's bytes, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def read_json(path: str | Path, what: str = "JSON file") -> Any:

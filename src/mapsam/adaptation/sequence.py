@@ -26,6 +26,7 @@ from torch import nn
 from mapsam.adaptation.config import AdaptConfig
 from mapsam.adaptation.replay import mixed_plan, replay_pool
 from mapsam.config import from_args, to_dict
+from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import label_path
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames, split_valid
@@ -33,7 +34,10 @@ from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_json
+from mapsam.output_folder import owned_folder
+from mapsam.pipeline.layout import METRICS_FILE as PIPELINE_METRICS
 from mapsam.pipeline.layout import SceneRun
+from mapsam.pipeline.stage_dir import is_complete
 from mapsam.segmentation.checkpoint import load_checkpoint
 from mapsam.segmentation.dataset import (
     LabelledFrame,
@@ -44,6 +48,8 @@ from mapsam.segmentation.dataset import (
 from mapsam.segmentation.inference import Segmenter, evaluate
 from mapsam.segmentation.train import fit
 
+ADAPT_KIND = "adapt"
+"""The kind of folder ``mapsam adapt`` owns (see mapsam.output_folder)."""
 METRICS_FILE = "adapt.json"
 FIGURE_FILE = "adapt.png"
 LABELS_DIR = "labels"
@@ -111,7 +117,8 @@ class SceneLabeller:
         self._sam = None
 
     def __call__(self, scene_dir: Path, model: nn.Module, weights: Path) -> Path:
-        from mapsam.pipeline.run import Models, file_sha256, run_scene
+        from mapsam.io import file_sha256
+        from mapsam.pipeline.run import Models, run_scene
         from mapsam.refinement.backends import build_segmenter
 
         if self._sam is None:
@@ -122,12 +129,37 @@ class SceneLabeller:
         return self.root / metrics["dirs"][self.labels]
 
 
-def labels_from_run(run_root: Path, scene_name: str, labels: str) -> Path:
-    """The label folder a finished ``mapsam run`` made for a scene."""
-    metrics = read_json(SceneRun(run_root, scene_name).metrics, f"{scene_name}'s pipeline metrics")
-    folder = Path(run_root) / metrics["dirs"][labels]
+def labels_from_run(run_root: Path, scene: Scene, labels: str) -> Path:
+    """The label folder a finished ``mapsam run`` made for ``scene``, found by the scene's id
+    (its folder name only says where to look first: another room may share it)."""
+    run_root = Path(run_root)
+    want = scene_id(scene)
+    own = SceneRun(run_root, scene.name).metrics
+    candidates = [own, *sorted(p for p in run_root.glob(f"*/{PIPELINE_METRICS}") if p != own)]
+    found = {p: read_json(p, "pipeline metrics") for p in candidates if p.is_file()}
+    if not found:
+        raise InputError(f"{own}: {scene.name}'s pipeline metrics not found")
+    metrics = next((m for m in found.values() if m.get("scene_id") == want), None)
+    if metrics is None:
+        same_name = found.get(own)
+        note = (
+            f"; {own.parent} holds another scene (id {same_name.get('scene_id', 'not recorded')})"
+            if same_name
+            else ""
+        )
+        raise InputError(
+            f"{run_root}: no outputs of scene {scene.root} (id {want}){note}; "
+            "run `mapsam run` on this scene first"
+        )
+    folder = run_root / metrics["dirs"][labels]
     if not folder.is_dir():
-        raise InputError(f"{folder}: {labels} label folder of {scene_name} not found")
+        raise InputError(f"{folder}: {labels} label folder of {scene.name} not found")
+    key = metrics.get("keys", {}).get(labels)
+    if key is not None and not is_complete(folder, key):
+        raise InputError(
+            f"{folder}: changed since {run_root}'s metrics were written (a re-run that did not "
+            "finish?); finish it with `mapsam run` before adapting on its labels"
+        )
     return folder
 
 
@@ -221,64 +253,65 @@ def adapt_sequence(
         },
         "steps": [],
     }
-    earlier: list[list[LabelledFrame]] = []
-    weights = Path(checkpoint)
-    for k, scene in enumerate(scenes):
-        start = time.perf_counter()
-        if labeller is not None:
-            label_dir = labeller(scene.root, model, weights)
-        else:
-            label_dir = labels_from_run(cfg.labels_from, scene.name, cfg.labels)
-        split = split_scene(scene, label_dir)
-        if len(split.train) < cfg.train.batch_size:
-            raise InputError(
-                f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
-                f"(frames before the validation part); adapting needs at least "
-                f"{cfg.train.batch_size} (the batch size)"
+    with owned_folder(root, ADAPT_KIND, legacy_record=METRICS_FILE):
+        earlier: list[list[LabelledFrame]] = []
+        weights = Path(checkpoint)
+        for k, scene in enumerate(scenes):
+            start = time.perf_counter()
+            if labeller is not None:
+                label_dir = labeller(scene.root, model, weights)
+            else:
+                label_dir = labels_from_run(cfg.labels_from, scene, cfg.labels)
+            split = split_scene(scene, label_dir)
+            if len(split.train) < cfg.train.batch_size:
+                raise InputError(
+                    f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
+                    f"(frames before the validation part); adapting needs at least "
+                    f"{cfg.train.batch_size} (the batch size)"
+                )
+            current = scene_frames(scene, split.train, label_dir)
+            pool = replay_pool(earlier, source_frames, cfg.replay)
+            dataset = SegmentationDataset(current + pool, cfg.augment, seed=cfg.train.seed)
+            plan = mixed_plan(len(current), len(pool), cfg.replay.mix, cfg.train.seed, k)
+            before = score(model, val_sets[scene.name], device)
+            target = checkpoint_path(root, k, scene.name)
+            run_record = {
+                "adapt": to_dict(cfg),
+                "position": k,
+                "scene": str(scene.root.resolve()),
+                "labels": str(label_dir.resolve()),
+                "init": str(weights.resolve()),
+                "replay_frames": len(pool),
+            }
+            result = fit(
+                model, dataset, cfg.train, ckpt.backbone, target, plan=plan, run_config=run_record
             )
-        current = scene_frames(scene, split.train, label_dir)
-        pool = replay_pool(earlier, source_frames, cfg.replay)
-        dataset = SegmentationDataset(current + pool, cfg.augment, seed=cfg.train.seed)
-        plan = mixed_plan(len(current), len(pool), cfg.replay.mix, cfg.train.seed, k)
-        before = score(model, val_sets[scene.name], device)
-        target = checkpoint_path(root, k, scene.name)
-        run_record = {
-            "adapt": to_dict(cfg),
-            "position": k,
-            "scene": str(scene.root.resolve()),
-            "labels": str(label_dir.resolve()),
-            "init": str(weights.resolve()),
-            "replay_frames": len(pool),
+            step = {
+                "scene": scene.name,
+                "position": k,
+                "labels": str(label_dir),
+                "train_frames": len(current),
+                "replay_frames": len(pool),
+                "val_frames": len(split.val),
+                "label_miou": score_labels(current),
+                "before": before,
+                "after": score(model, val_sets[scene.name], device),
+                "loss": [h["loss"] for h in result.history],
+                "train_seconds": sum(h["train_seconds"] for h in result.history),
+                "seconds": time.perf_counter() - start,
+                "checkpoint": str(target.relative_to(root)),
+            }
+            record["steps"].append(step)
+            record["summary"] = summarize(record)
+            write_json(root / METRICS_FILE, record)
+            if on_scene is not None:
+                on_scene(step)
+            earlier.append(current)
+            weights = target
+        record["final"] = {
+            "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
+            "source_val": score(model, source_val_frames, device),
         }
-        result = fit(
-            model, dataset, cfg.train, ckpt.backbone, target, plan=plan, run_config=run_record
-        )
-        step = {
-            "scene": scene.name,
-            "position": k,
-            "labels": str(label_dir),
-            "train_frames": len(current),
-            "replay_frames": len(pool),
-            "val_frames": len(split.val),
-            "label_miou": score_labels(current),
-            "before": before,
-            "after": score(model, val_sets[scene.name], device),
-            "loss": [h["loss"] for h in result.history],
-            "train_seconds": sum(h["train_seconds"] for h in result.history),
-            "seconds": time.perf_counter() - start,
-            "checkpoint": str(target.relative_to(root)),
-        }
-        record["steps"].append(step)
         record["summary"] = summarize(record)
         write_json(root / METRICS_FILE, record)
-        if on_scene is not None:
-            on_scene(step)
-        earlier.append(current)
-        weights = target
-    record["final"] = {
-        "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
-        "source_val": score(model, source_val_frames, device),
-    }
-    record["summary"] = summarize(record)
-    write_json(root / METRICS_FILE, record)
     return record

@@ -20,6 +20,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--workers", type=int, default=1, help="processes rendering each scene (same bytes)"
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace scenes generated earlier in OUT_DIR whole (default: refuse a non-empty "
+        "scene folder)",
+    )
     p.set_defaults(run=run)
 
 
@@ -32,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.io import write_json
 
     cfg = from_args(GenerateConfig, args)
-    paths = generate_scenes(cfg, args.out_dir, workers=args.workers)
+    paths = generate_scenes(cfg, args.out_dir, workers=args.workers, overwrite=args.overwrite)
     write_json(Path(args.out_dir) / "generate.json", to_dict(cfg))
     for p in paths:
         print(p)

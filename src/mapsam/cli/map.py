@@ -24,7 +24,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--labels", default="gt", help="'gt', 'none', or a folder of <frame_id>.png label images"
     )
     p.add_argument("--voxel", type=float, default=0.05, help="voxel size in metres (default 0.05)")
-    p.add_argument("--out", required=True, help="map file to write (.npz); mesh and record beside")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="map file to write (.npz); mesh (.ply) and record (.json) beside",
+    )
     p.add_argument("--every", type=int, default=1, help="integrate every k-th frame (Kimera: 10)")
     p.add_argument("--no-mesh", action="store_true", help="do not export the mesh")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
@@ -40,15 +44,17 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args, to_dict
     from mapsam.data.label_folder import read_confidence, read_labels
     from mapsam.data.scannet import Scene
-    from mapsam.data.selection import select_frames
+    from mapsam.data.selection import require_frames, select_frames
     from mapsam.device import pick_device
     from mapsam.errors import InputError
-    from mapsam.io import write_json
+    from mapsam.io import remove_stale_temporaries, write_json
     from mapsam.mapping import MapConfig, SemanticMap
+    from mapsam.mapping.storage import check_map_target
     from mapsam.progress import progress
 
     if args.every < 1:
         raise InputError(f"--every must be >= 1, got {args.every}")
+    out = check_map_target(Path(args.out))
     cfg = from_args(MapConfig, {**vars(args), "voxel_size": args.voxel}).validate()
     scene = Scene(args.scene, size=args.size, label_map=args.label_map)
     source = args.labels
@@ -57,9 +63,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--labels {source}: not 'gt', 'none' or a folder of label PNGs")
     if source == "gt" and not scene.has_gt:
         raise InputError(f"{scene.root}: no GT labels (label-filt/); use --labels none or DIR")
-    out = Path(args.out)
     smap = SemanticMap(cfg, pick_device(args.device))
-    sel = select_frames(scene, every=args.every, read_gt=False)
+    sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
+    remove_stale_temporaries(out.parent, recursive=False)
     start = time.perf_counter()
     for i in progress(sel.frames, f"{scene.name}: integrate"):
         labels = confidence = None

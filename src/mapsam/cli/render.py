@@ -34,11 +34,12 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.camera import format_size
     from mapsam.data.label_folder import write_depth, write_labels
     from mapsam.data.scannet import Scene
-    from mapsam.data.selection import select_frames
+    from mapsam.data.selection import require_frames, select_frames
     from mapsam.device import pick_device
     from mapsam.errors import InputError
     from mapsam.io import write_json
     from mapsam.mapping import SemanticMap
+    from mapsam.output_folder import owned_folder
     from mapsam.progress import progress
 
     if args.every < 1:
@@ -46,33 +47,34 @@ def run(args: argparse.Namespace) -> int:
     smap = SemanticMap.load(args.map, pick_device(args.device))
     scene = Scene(args.scene, size=args.size, label_map=args.label_map)
     out = Path(args.out)
-    sel = select_frames(scene, every=args.every, read_gt=False)
-    K, size = scene.K_color, scene.working_size
-    hit = labelled = pixels = 0
-    start = time.perf_counter()
-    for i in progress(sel.frames, f"{scene.name}: render"):
-        r = smap.render(K, scene.read_pose(i), size)
-        write_labels(out, i, r.label, r.confidence)
-        if args.depth:
-            write_depth(out, i, r.depth)
-        hit += int(r.hit.sum())
-        labelled += int((r.label > 0).sum())
-        pixels += r.label.size
-    seconds = time.perf_counter() - start
-    record = {
-        "map": str(args.map),
-        "scene": str(scene.root),
-        "size": format_size(size),
-        "every": args.every,
-        "frames": len(sel.frames),
-        "skipped_pose": len(sel.skipped_pose),
-        "hit_fraction": hit / pixels if pixels else None,
-        "labelled_fraction": labelled / pixels if pixels else None,
-        "seconds": seconds,
-        "frames_per_second": len(sel.frames) / seconds if seconds else None,
-        "device": str(smap.device),
-    }
-    write_json(out / "render.json", record)
+    sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
+    with owned_folder(out, "render"):
+        K, size = scene.K_color, scene.working_size
+        hit = labelled = pixels = 0
+        start = time.perf_counter()
+        for i in progress(sel.frames, f"{scene.name}: render"):
+            r = smap.render(K, scene.read_pose(i), size)
+            write_labels(out, i, r.label, r.confidence)
+            if args.depth:
+                write_depth(out, i, r.depth)
+            hit += int(r.hit.sum())
+            labelled += int((r.label > 0).sum())
+            pixels += r.label.size
+        seconds = time.perf_counter() - start
+        record = {
+            "map": str(args.map),
+            "scene": str(scene.root),
+            "size": format_size(size),
+            "every": args.every,
+            "frames": len(sel.frames),
+            "skipped_pose": len(sel.skipped_pose),
+            "hit_fraction": hit / pixels if pixels else None,
+            "labelled_fraction": labelled / pixels if pixels else None,
+            "seconds": seconds,
+            "frames_per_second": len(sel.frames) / seconds if seconds else None,
+            "device": str(smap.device),
+        }
+        write_json(out / "render.json", record)
     if args.json:
         print_json(record)
     else:

@@ -43,21 +43,23 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from mapsam.camera import format_size
     from mapsam.data.scannet import Scene
-    from mapsam.data.selection import select_frames
+    from mapsam.data.selection import require_frames, select_frames
+    from mapsam.output_folder import owned_folder
     from mapsam.segmentation.checkpoint import load_checkpoint
     from mapsam.segmentation.inference import Segmenter, segment_scene
 
     scene = Scene(args.scene, size=args.size, label_map=args.label_map)
     ckpt = load_checkpoint(args.checkpoint, backbone=args.backbone, trusted=args.trust_checkpoint)
     segmenter = Segmenter(ckpt.model, args.device, fp16=args.fp16, batch_size=args.batch_size)
-    frames = select_frames(scene, every=args.every, read_gt=False).frames
+    frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
     record = {
         "checkpoint": str(ckpt.path),
         "backbone": ckpt.backbone,
         "working_size": format_size(scene.working_size),
         "every": args.every,
     }
-    summary = segment_scene(segmenter, scene, args.out, frames, record=record)
+    with owned_folder(args.out, "segment"):
+        summary = segment_scene(segmenter, scene, args.out, frames, record=record)
     if args.json:
         print_json(summary)
         return 0

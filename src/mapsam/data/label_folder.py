@@ -30,6 +30,10 @@ def confidence_path(folder: Path, frame_id: int) -> Path:
     return Path(folder) / CONFIDENCE_DIR / f"{frame_id}.png"
 
 
+def depth_path(folder: Path, frame_id: int) -> Path:
+    return Path(folder) / DEPTH_DIR / f"{frame_id}.png"
+
+
 def write_labels(
     folder: Path, frame_id: int, labels: np.ndarray, confidence: np.ndarray | None = None
 ) -> None:
@@ -43,7 +47,7 @@ def write_labels(
 
 def write_depth(folder: Path, frame_id: int, depth: np.ndarray) -> None:
     mm = np.clip(np.round(depth * DEPTH_SHIFT), 0, 65535).astype(np.uint16)
-    write_image(Path(folder) / DEPTH_DIR / f"{frame_id}.png", mm)
+    write_image(depth_path(folder, frame_id), mm)
 
 
 def read_labels(folder: Path, frame_id: int) -> np.ndarray:

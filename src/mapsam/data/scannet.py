@@ -21,6 +21,7 @@ from mapsam import labels as nyu40
 from mapsam.camera import (
     Size,
     check_intrinsics,
+    check_intrinsics_fit,
     check_pose,
     is_finite_pose,
     scale_intrinsics,
@@ -123,12 +124,14 @@ class Scene:
     @functools.cached_property
     def K_color_native(self) -> np.ndarray:
         path = self.root / INTRINSIC_COLOR
-        return check_intrinsics(read_matrix(path, (4, 4), "colour intrinsics"), str(path))
+        K = check_intrinsics(read_matrix(path, (4, 4), "colour intrinsics"), str(path))
+        return check_intrinsics_fit(K, self.color_size, str(path))
 
     @functools.cached_property
     def K_depth_native(self) -> np.ndarray:
         path = self.root / INTRINSIC_DEPTH
-        return check_intrinsics(read_matrix(path, (4, 4), "depth intrinsics"), str(path))
+        K = check_intrinsics(read_matrix(path, (4, 4), "depth intrinsics"), str(path))
+        return check_intrinsics_fit(K, self.depth_size, str(path))
 
     @functools.cached_property
     def color_size(self) -> Size:

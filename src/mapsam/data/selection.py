@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from mapsam.camera import is_finite_pose
-from mapsam.data.scannet import Scene
+from mapsam.data.scannet import COLOR_DIR, Scene
+from mapsam.errors import InputError
 
 EVAL_FRACTION = 0.8
 """The protocol evaluates on the first 80% of valid frames; the rest validate adaptation."""
@@ -52,3 +53,16 @@ def select_frames(
                 valid.append(i)
     evaluation, validation = split_valid(valid, eval_fraction)
     return FrameSelection(frames, skipped, valid, evaluation, validation)
+
+
+def require_frames(scene: Scene, sel: FrameSelection) -> FrameSelection:
+    """``sel``, unless it holds no frame to work on: an empty scene, or one whose every pose is
+    non-finite, is an InputError (a command would otherwise succeed having done nothing)."""
+    if not scene.frame_ids:
+        raise InputError(f"{scene.root}: no frames (no colour images in {COLOR_DIR}/)")
+    if not sel.frames:
+        raise InputError(
+            f"{scene.root}: none of the {len(sel.skipped_pose)} selected frames has a finite "
+            "pose (all are skipped as untracked): nothing to work on"
+        )
+    return sel

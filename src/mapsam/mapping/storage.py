@@ -21,6 +21,23 @@ if TYPE_CHECKING:
     from mapsam.mapping.semantic_map import SemanticMap
 
 FORMAT = "mapsam-semantic-map/1"
+SUFFIX = ".npz"
+
+
+def check_map_target(path: Path) -> Path:
+    """``path`` if a map may be written there: it ends in .npz (the mesh and the record go
+    beside it as .ply and .json, so any other name would have them overwrite the map), and it
+    is not a folder or a file that is not a mapsam map."""
+    if path.suffix != SUFFIX:
+        raise InputError(
+            f"{path}: the map file must end in {SUFFIX} (its mesh and record are written beside "
+            f"it as {path.with_suffix('.ply').name} and {path.with_suffix('.json').name})"
+        )
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder; give the map file to write")
+    if path.exists():
+        load_meta(path)  # raises unless it is a map mapsam wrote, which may be replaced
+    return path
 
 
 def save_map(smap: SemanticMap, path: str | Path) -> None:
@@ -44,22 +61,43 @@ def save_map(smap: SemanticMap, path: str | Path) -> None:
         )
 
 
-def load_map(path: str | Path, device: str | torch.device = "cpu") -> SemanticMap:
-    from mapsam.mapping.semantic_map import SemanticMap
-
-    path = Path(path)
+def _read_npz(path: Path, names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise InputError(f"{path}: map file not found")
     try:
         with np.load(path, allow_pickle=False) as z:
-            files = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as e:
-        raise InputError(f"{path}: not a mapsam map (.npz) ({e})") from None
+            return {k: z[k] for k in z.files if names is None or k in names}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise InputError(f"{path}: not a mapsam map (.npz) ({e or type(e).__name__})") from None
+
+
+def _meta(path: Path, files: dict[str, np.ndarray]) -> dict:
+    if "meta" not in files:
+        raise InputError(f"{path}: not a mapsam map (missing meta / coords)")
+    try:
+        meta = json.loads(str(files["meta"]))
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else None
+        raise InputError(f"{path}: map format {found!r}, expected {FORMAT!r}")
+    return meta
+
+
+def load_meta(path: str | Path) -> dict:
+    """The map's metadata (format, config, counters) without reading its voxels."""
+    path = Path(path)
+    return _meta(path, _read_npz(path, ("meta",)))
+
+
+def load_map(path: str | Path, device: str | torch.device = "cpu") -> SemanticMap:
+    from mapsam.mapping.semantic_map import SemanticMap
+
+    path = Path(path)
+    files = _read_npz(path)
     if "meta" not in files or "coords" not in files:
         raise InputError(f"{path}: not a mapsam map (missing meta / coords)")
-    meta = json.loads(str(files["meta"]))
-    if meta.get("format") != FORMAT:
-        raise InputError(f"{path}: map format {meta.get('format')!r}, expected {FORMAT!r}")
+    meta = _meta(path, files)
     smap = SemanticMap(from_args(MapConfig, meta["config"]), device)
     grid = smap.grid
     coords = torch.from_numpy(files["coords"]).to(device)

@@ -30,6 +30,9 @@ class NetworkConfig:
     checkpoint: Path | None = option(
         None, "DeepLabV3 checkpoint (mapsam, torchvision or Lightning)"
     )
+    trust_checkpoint: bool = option(
+        False, "allow a checkpoint that holds pickled Python objects (only files you trust)"
+    )
     batch_size: int = option(8, "frames per forward pass")
     fp16: bool = option(False, "half precision inference (CUDA only)")
     device: str = option("auto", "torch device: auto (CUDA when present), cpu, cuda, cuda:1")

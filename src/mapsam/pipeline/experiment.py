@@ -21,8 +21,10 @@ from mapsam.config import option, to_dict
 from mapsam.data.scannet import Scene
 from mapsam.device import seed_everything
 from mapsam.io import write_json
+from mapsam.output_folder import owned_folder
 from mapsam.pipeline.config import RunConfig
-from mapsam.pipeline.run import Models, run_scene, scene_names
+from mapsam.pipeline.layout import RUN_KIND
+from mapsam.pipeline.run import Models, check_scenes, run_scene
 from mapsam.progress import progress
 
 EXPERIMENT_FILE = "experiment.json"
@@ -116,8 +118,7 @@ def run_experiment(
     """Every cell on every scene; writes ``RUN/experiment.json`` (and updates it per scene)."""
     from mapsam.refinement import EmbeddingCache
 
-    scene_names([Path(d) for d in scene_dirs])
-    scenes = [Scene(d, size=base.frames.size, label_map=base.frames.label_map) for d in scene_dirs]
+    scenes = check_scenes([Path(d) for d in scene_dirs], base)
     seed_everything(base.seed)
     models = Models.load(base)
     run_root = Path(run_root)
@@ -140,15 +141,16 @@ def run_experiment(
         "scenes": {},
         "seconds": {},
     }
-    for scene in scenes:
-        start = time.perf_counter()
-        cache = EmbeddingCache(max_items=2 * len(scene) + 2)
-        per_cell = {}
-        for cell in progress(plan, f"{scene.name}: cells", unit="cell"):
-            m = run_scene(scene.root, run_root, cell_config(base, cell, scene), models, cache)
-            m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
-            per_cell[cell.name] = m
-        result["scenes"][scene.name] = per_cell
-        result["seconds"][scene.name] = time.perf_counter() - start
-        write_json(run_root / EXPERIMENT_FILE, result)
+    with owned_folder(run_root, RUN_KIND, legacy_record=EXPERIMENT_FILE):
+        for scene in scenes:
+            start = time.perf_counter()
+            cache = EmbeddingCache(max_items=2 * len(scene) + 2)
+            per_cell = {}
+            for cell in progress(plan, f"{scene.name}: cells", unit="cell"):
+                m = run_scene(scene.root, run_root, cell_config(base, cell, scene), models, cache)
+                m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
+                per_cell[cell.name] = m
+            result["scenes"][scene.name] = per_cell
+            result["seconds"][scene.name] = time.perf_counter() - start
+            write_json(run_root / EXPERIMENT_FILE, result)
     return result

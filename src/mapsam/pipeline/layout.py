@@ -11,7 +11,8 @@
     RUN/<scene>/refined_5cm_<strategy>_<preset>_<samsize>/   <i>.png, records/<i>.json
     RUN/<scene>/metrics.json             mIoU of DeepLab, pseudo and refined labels
 
-Each stage folder holds ``stage.json`` (see :mod:`mapsam.pipeline.stage_dir`).
+Each stage folder holds ``stage.json`` (see :mod:`mapsam.pipeline.stage_dir`); the run folder
+holds the marker and lock of :mod:`mapsam.output_folder`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from mapsam.camera import Size, format_size
 from mapsam.config import to_dict
 from mapsam.refinement.config import RefineConfig, preset_string
 
+RUN_KIND = "run"
+"""The kind of folder ``mapsam run`` and ``mapsam experiment`` own (see mapsam.output_folder)."""
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.json"
 SELECTION_FILE = "selection.json"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import statistics
 import sys
 import time
@@ -12,24 +11,18 @@ from typing import Any
 
 from mapsam.camera import format_size
 from mapsam.config import to_dict
+from mapsam.data.fingerprint import SceneFingerprint, scene_id
 from mapsam.data.scannet import Scene
-from mapsam.data.selection import select_frames
+from mapsam.data.selection import require_frames, select_frames
 from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
-from mapsam.io import write_json
+from mapsam.io import file_sha256, read_json, write_json
+from mapsam.output_folder import owned_folder
 from mapsam.pipeline import stages
 from mapsam.pipeline.config import RunConfig
-from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE, SceneRun
+from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE, RUN_KIND, SceneRun
 from mapsam.pipeline.stage_dir import StageDir
 from mapsam.refinement.config import preset_string
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass
@@ -49,15 +42,22 @@ class Models:
         if net.checkpoint is None:
             raise InputError("no DeepLab checkpoint given (--checkpoint CKPT)")
         path = Path(net.checkpoint)
-        segmenter = Segmenter.from_checkpoint(path, net.device, net.fp16, net.batch_size)
+        segmenter = Segmenter.from_checkpoint(
+            path, net.device, net.fp16, net.batch_size, trusted=net.trust_checkpoint
+        )
         return cls(segmenter, build_segmenter(cfg.sam), file_sha256(path))
 
 
-def scene_names(scene_dirs: list[Path]) -> list[str]:
+def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
+    """The scenes, read before any work: missing, empty or untracked scenes stop the run, and
+    folder names (which name their outputs) must be unique."""
     names = [Path(d).name for d in scene_dirs]
     if len(set(names)) != len(names):
         raise InputError(f"scene folder names must be unique within a run, got {names}")
-    return names
+    scenes = [Scene(d, size=cfg.frames.size, label_map=cfg.frames.label_map) for d in scene_dirs]
+    for scene in scenes:
+        require_frames(scene, select_frames(scene, read_gt=False))
+    return scenes
 
 
 def run_scene(
@@ -73,7 +73,8 @@ def run_scene(
     fc = cfg.frames
     scene = Scene(scene_dir, size=fc.size, label_map=fc.label_map)
     out = SceneRun(run_root, scene.name)
-    sel = select_frames(scene)
+    sel = require_frames(scene, select_frames(scene))
+    fingerprint = SceneFingerprint.of(scene)
     write_json(out.selection, sel.to_dict())
     render_ids = sel.frames[:: fc.every]
     integrate_ids = sel.frames[:: fc.integrate_every]
@@ -82,14 +83,26 @@ def run_scene(
     eval_ids = [i for i in render_ids if i in wanted]
     device = pick_device(cfg.network.device)
 
-    base = {"scene": str(scene.root.resolve()), "size": list(scene.working_size)}
     seg = StageDir(
-        out.deeplab, {**base, "checkpoint": models.checkpoint_sha256, "fp16": cfg.network.fp16}
+        out.deeplab,
+        {
+            "color": fingerprint.color,
+            "size": list(scene.working_size),
+            "checkpoint": models.checkpoint_sha256,
+            "fp16": cfg.network.fp16,
+        },
+        stages.labelled_files(out.deeplab),
     )
     timings = {"segment": stages.segment(scene, segment_ids, seg, models.segmenter)}
     voxel = cfg.map.voxel_size
     mapped = StageDir(
-        out.map(voxel), {"labels": seg.key, "map": to_dict(cfg.map), "frames": integrate_ids}
+        out.map(voxel),
+        {
+            "labels": seg.key,
+            **fingerprint.geometry,
+            "map": to_dict(cfg.map),
+            "frames": integrate_ids,
+        },
     )
     smap_cache: dict[str, Any] = {}
 
@@ -104,28 +117,34 @@ def run_scene(
         smap_loader()
     else:
         timings["integrate"] = mapped.summary
-    pseudo = StageDir(out.pseudo(voxel), {"map": mapped.key})
+    pseudo = StageDir(
+        out.pseudo(voxel), {"map": mapped.key}, stages.rendered_files(out.pseudo(voxel))
+    )
     timings["render"] = stages.render(scene, render_ids, smap_loader, pseudo)
 
     rc = cfg.refine
     sam_size = tuple(rc.sam_size) if rc.sam_size else scene.working_size
     rgb_scene = scene if sam_size == scene.working_size else Scene(scene_dir, size=None)
     options = preset_string(rc.options())
+    refined_dir = out.refined(voxel, rc, sam_size)
     refined = StageDir(
-        out.refined(voxel, rc, sam_size),
+        refined_dir,
         {
             "pseudo": pseudo.key,
             "refine": to_dict(rc),
             "sam": models.sam.model_id,
             "rgb_size": list(rgb_scene.working_size),
         },
+        stages.refined_files(refined_dir),
     )
+    labelled = {"deeplab": seg, "pseudo": pseudo, "refined": refined}
     cache = cache if cache is not None else EmbeddingCache()
     timings["refine"] = stages.refine(
         scene, rgb_scene, render_ids, pseudo.path, refined, rc, models.sam, cache
     )
     metrics: dict[str, Any] = {
         "scene": scene.name,
+        "scene_id": scene_id(scene, fingerprint),
         "frames": {
             "total": len(scene),
             "tracked": len(sel.frames),
@@ -138,10 +157,8 @@ def run_scene(
         "options": options,
         "sam_size": format_size(sam_size),
         "timings": timings,
-        "dirs": {
-            name: str(stage.path.relative_to(run_root))
-            for name, stage in (("deeplab", seg), ("pseudo", pseudo), ("refined", refined))
-        },
+        "dirs": {name: str(stage.path.relative_to(run_root)) for name, stage in labelled.items()},
+        "keys": {name: stage.key for name, stage in labelled.items()},
     }
     if eval_ids:
         metrics["evaluation"] = stages.evaluate(
@@ -172,21 +189,41 @@ def summarize(per_scene: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def start_record(run_root: Path, record: dict[str, Any]) -> None:
+    """Write ``RUN/config.json``; when the settings differ from the last run's, say so and drop
+    its ``metrics.json`` first, so that a run stopped half-way never leaves new settings beside
+    old metrics."""
+    config_path = run_root / CONFIG_FILE
+    previous = read_json(config_path, "run config") if config_path.is_file() else None
+    if previous is not None and previous != record:
+        changed = sorted(
+            k for k in record.keys() | previous.keys() if record.get(k) != previous.get(k)
+        )
+        print(
+            f"notice: {run_root}: settings differ from the last run here ({', '.join(changed)}); "
+            "its metrics.json is replaced when this run ends",
+            file=sys.stderr,
+        )
+        (run_root / METRICS_FILE).unlink(missing_ok=True)
+    write_json(config_path, record)
+
+
 def run_pipeline(scene_dirs: list[Path], run_root: Path, cfg: RunConfig) -> dict[str, Any]:
-    """Run every scene; writes ``RUN/config.json`` first and ``RUN/metrics.json`` last."""
-    scene_names([Path(d) for d in scene_dirs])
-    for d in scene_dirs:
-        Scene(d, size=cfg.frames.size)  # fail on a missing scene before any work
+    """Run every scene; writes ``RUN/config.json`` first and ``RUN/metrics.json`` last.
+
+    The run folder is owned and locked (:mod:`mapsam.output_folder`) while the run writes."""
+    check_scenes([Path(d) for d in scene_dirs], cfg)
     seed_everything(cfg.seed)
     models = Models.load(cfg)
     run_root = Path(run_root)
-    write_json(run_root / CONFIG_FILE, {"scenes": [str(d) for d in scene_dirs], **to_dict(cfg)})
-    start = time.perf_counter()
-    per_scene = [run_scene(Path(d), run_root, cfg, models) for d in scene_dirs]
-    result = {
-        "summary": summarize(per_scene),
-        "seconds": time.perf_counter() - start,
-        "scenes": {m["scene"]: m for m in per_scene},
-    }
-    write_json(run_root / METRICS_FILE, result)
+    with owned_folder(run_root, RUN_KIND, legacy_record=CONFIG_FILE):
+        start_record(run_root, {"scenes": [str(d) for d in scene_dirs], **to_dict(cfg)})
+        start = time.perf_counter()
+        per_scene = [run_scene(Path(d), run_root, cfg, models) for d in scene_dirs]
+        result = {
+            "summary": summarize(per_scene),
+            "seconds": time.perf_counter() - start,
+            "scenes": {m["scene"]: m for m in per_scene},
+        }
+        write_json(run_root / METRICS_FILE, result)
     return result

@@ -1,23 +1,38 @@
 """A stage's output folder that knows what produced it, so runs reuse and resume safely.
 
 Each folder holds ``stage.json``: the parameters that determine its content (including those of
-the stages it was computed from) and whether it is complete. A folder whose parameters differ
-from the ones asked for is stale and is emptied before work starts; a folder with the same
-parameters but not complete was interrupted, and its per-frame files (each written atomically,
-so never half-written) are kept and only the missing frames are computed.
+the stages it was computed from, and fingerprints of the scene files it read), whether it is
+complete, the frames computed under those parameters and the time they took over every session.
+A folder with the same parameters but not complete was interrupted: its recorded frames are kept
+and only the others are computed. A folder whose parameters differ is stale: nothing is deleted
+first; every frame is computed again and replaces its file atomically, and when the stage
+completes the stale frames it did not recompute are removed (files mapsam wrote, which
+``stage.json`` lists). A folder without ``stage.json`` that holds files is not mapsam's and is
+refused.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import shutil
+import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from mapsam.io import read_json, write_json
+from mapsam.errors import InputError
+from mapsam.io import make_dirs, read_json, write_json
 
 STAGE_FILE = "stage.json"
+FLUSH_SECONDS = 1.0
+"""How often progress is written to ``stage.json`` (frames not yet recorded are redone)."""
+
+
+def is_complete(folder: str | Path, key: str) -> bool:
+    """Whether ``folder`` holds a complete stage computed with the parameters of ``key``."""
+    f = Path(folder) / STAGE_FILE
+    rec = read_json(f, "stage record") if f.exists() else None
+    return rec is not None and rec.get("key") == key and bool(rec.get("complete"))
 
 
 def params_key(params: dict[str, Any]) -> str:
@@ -27,10 +42,20 @@ def params_key(params: dict[str, Any]) -> str:
 
 
 class StageDir:
-    def __init__(self, path: str | Path, params: dict[str, Any]) -> None:
+    """``frame_files(i)`` lists the files a per-frame stage writes for frame ``i``."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        params: dict[str, Any],
+        frame_files: Callable[[int], Iterable[Path]] | None = None,
+    ) -> None:
         self.path = Path(path)
         self.params = params
         self.key = params_key(params)
+        self.frame_files = frame_files
+        self._state: dict[str, Any] | None = None
+        self._flushed = 0.0
 
     def _record(self) -> dict[str, Any] | None:
         f = self.path / STAGE_FILE
@@ -38,29 +63,84 @@ class StageDir:
 
     @property
     def complete(self) -> bool:
-        rec = self._record()
-        return rec is not None and rec.get("key") == self.key and rec.get("complete", False)
+        if self._state is None:
+            return is_complete(self.path, self.key)
+        return bool(self._state["complete"])
 
     def begin(self) -> bool:
         """Prepare the folder; returns True when the stage is already complete (nothing to do)."""
         rec = self._record()
         if rec is not None and rec.get("key") == self.key:
+            self._state = rec
             return bool(rec.get("complete"))
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        self.path.mkdir(parents=True)
-        write_json(
-            self.path / STAGE_FILE, {"key": self.key, "complete": False, "params": self.params}
-        )
+        if rec is None and self.path.is_dir() and any(self.path.iterdir()):
+            raise InputError(
+                f"{self.path}: holds files but no {STAGE_FILE}, so mapsam did not write them and "
+                "will not replace them; move them out of the run folder"
+            )
+        make_dirs(self.path)
+        written = set((rec or {}).get("written", [])) | set((rec or {}).get("done", []))
+        self._state = {
+            "key": self.key,
+            "complete": False,
+            "params": self.params,
+            "done": [],
+            "written": sorted(written),
+            "seconds": 0.0,
+            "totals": {},
+        }
+        self._write()
         return False
 
-    def finish(self, summary: dict[str, Any] | None = None) -> None:
-        write_json(
-            self.path / STAGE_FILE,
-            {"key": self.key, "complete": True, "params": self.params, "summary": summary or {}},
-        )
+    def _write(self) -> None:
+        write_json(self.path / STAGE_FILE, self._state)
+        self._flushed = time.perf_counter()
+
+    def todo(self, ids: Iterable[int]) -> list[int]:
+        """The frames of ``ids`` not computed under these parameters (or whose files are gone)."""
+        done = set(self._state.get("done", []))
+        files = self.frame_files or (lambda i: ())
+        return [i for i in ids if i not in done or not all(f.exists() for f in files(i))]
+
+    def record(
+        self, ids: Iterable[int], seconds: float, totals: dict[str, float] | None = None
+    ) -> None:
+        """Frames ``ids`` are written, in ``seconds``; ``totals`` add up per-stage counters."""
+        state = self._state
+        state["done"] = sorted(set(state["done"]) | set(ids))
+        state["written"] = sorted(set(state["written"]) | set(ids))
+        state["seconds"] += seconds
+        for k, v in (totals or {}).items():
+            state["totals"][k] = state["totals"].get(k, 0.0) + v
+        if time.perf_counter() - self._flushed >= FLUSH_SECONDS:
+            self._write()
+
+    def timing(self) -> dict[str, Any]:
+        """Frames computed under these parameters and their time, over every session."""
+        n, seconds = len(self._state["done"]), self._state["seconds"]
+        return {
+            "frames_computed": n,
+            "seconds": seconds,
+            "seconds_per_frame": seconds / n if n else None,
+        }
+
+    @property
+    def totals(self) -> dict[str, float]:
+        return dict(self._state["totals"])
+
+    def finish(self, summary: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Mark complete with ``summary``; removes stale frames' files (see the module)."""
+        state = self._state
+        stale = set(state["written"]) - set(state["done"])
+        if self.frame_files is not None:
+            for i in stale:
+                for f in self.frame_files(i):
+                    f.unlink(missing_ok=True)
+        state.update(written=state["done"], complete=True, summary=summary or {})
+        self._write()
+        return state["summary"]
 
     @property
     def summary(self) -> dict[str, Any]:
-        rec = self._record()
+        rec = self._state or self._record()
         return (rec or {}).get("summary", {})

@@ -1,9 +1,9 @@
 """The pipeline's stages on one scene, each a function over a stage folder (cached, resumable).
 
-Every stage takes the frame ids it must produce, skips those already on disk (files are
-written atomically), and records its parameters and timings in ``stage.json``. Per-frame
-stages key their folder by what determines one frame's output, not by the frame list, so a
-run over more frames adds only the missing ones.
+Every stage takes the frame ids it must produce, skips those its ``stage.json`` records as done
+(files are written atomically), and records its parameters and timings there, summed over every
+session that worked on it. Per-frame stages key their folder by what determines one frame's
+output, not by the frame list, so a run over more frames adds only the missing ones.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from typing import Any
 
 from mapsam.data.label_folder import (
     confidence_path,
+    depth_path,
     label_path,
     read_confidence,
     read_labels,
@@ -29,44 +30,39 @@ from mapsam.segmentation.inference import Segmenter
 
 MAP_FILE = "map.npz"
 MESH_FILE = "mesh.ply"
+RECORDS_DIR = "records"
 
 
-def _missing(stage_dir: Path, ids: list[int], with_confidence: bool = True) -> list[int]:
-    def done(i: int) -> bool:
-        return label_path(stage_dir, i).exists() and (
-            not with_confidence or confidence_path(stage_dir, i).exists()
-        )
-
-    return [i for i in ids if not done(i)]
+def labelled_files(folder: Path) -> Callable[[int], list[Path]]:
+    """The files of one frame of a segment stage: labels and confidence."""
+    return lambda i: [label_path(folder, i), confidence_path(folder, i)]
 
 
-def _timed(stage: StageDir, todo: list[int], work: Callable[[list[int]], None]) -> dict:
-    start = time.perf_counter()
-    work(todo)
-    seconds = time.perf_counter() - start
-    return {
-        "frames_computed": len(todo),
-        "seconds": seconds,
-        "seconds_per_frame": seconds / len(todo) if todo else None,
-    }
+def rendered_files(folder: Path) -> Callable[[int], list[Path]]:
+    """The files of one frame of a render stage: labels, confidence and depth."""
+    return lambda i: [label_path(folder, i), confidence_path(folder, i), depth_path(folder, i)]
+
+
+def refined_files(folder: Path) -> Callable[[int], list[Path]]:
+    """The files of one frame of a refine stage: labels and the prompt record."""
+    return lambda i: [label_path(folder, i), Path(folder) / RECORDS_DIR / f"{i}.json"]
 
 
 def segment(scene: Scene, ids: list[int], stage: StageDir, segmenter: Segmenter) -> dict:
     """DeepLab labels and confidence for ``ids``."""
     stage.begin()
-    todo = _missing(stage.path, ids)
+    todo = stage.todo(ids)
     if not todo and stage.complete:
         return stage.summary
-
-    def work(todo: list[int]) -> None:
-        for batch, pred in segmenter.predict_scene(scene, todo, desc=f"{scene.name}: segment"):
-            conf = pred.confidence
-            for k, i in enumerate(batch):
-                write_labels(stage.path, i, pred.labels[k], conf[k])
-
-    summary = _timed(stage, todo, work)
-    stage.finish(summary)
-    return summary
+    tick = time.perf_counter()
+    for batch, pred in segmenter.predict_scene(scene, todo, desc=f"{scene.name}: segment"):
+        conf = pred.confidence
+        for k, i in enumerate(batch):
+            write_labels(stage.path, i, pred.labels[k], conf[k])
+        now = time.perf_counter()
+        stage.record(batch, now - tick)
+        tick = now
+    return stage.finish(stage.timing())
 
 
 def integrate(scene: Scene, ids: list[int], labels_dir: Path, stage: StageDir, map_cfg, device):
@@ -95,27 +91,23 @@ def integrate(scene: Scene, ids: list[int], labels_dir: Path, stage: StageDir, m
         "counters": dict(smap.counters),
         "memory": smap.memory_stats(),
     }
-    stage.finish(summary)
-    return smap, summary
+    return smap, stage.finish(summary)
 
 
 def render(scene: Scene, ids: list[int], smap_loader: Callable[[], Any], stage: StageDir) -> dict:
     """Ray cast the map into every frame: pseudo-labels, their confidence and depth."""
     stage.begin()
-    todo = _missing(stage.path, ids)
+    todo = stage.todo(ids)
     if not todo and stage.complete:
         return stage.summary
-
-    def work(todo: list[int]) -> None:
-        smap = smap_loader() if todo else None
-        for i in progress(todo, f"{scene.name}: render"):
-            result = smap.render(scene.K_color, scene.read_pose(i), scene.working_size)
-            write_depth(stage.path, i, result.depth)
-            write_labels(stage.path, i, result.label, result.confidence)
-
-    summary = _timed(stage, todo, work)
-    stage.finish(summary)
-    return summary
+    smap = smap_loader() if todo else None
+    for i in progress(todo, f"{scene.name}: render"):
+        start = time.perf_counter()
+        result = smap.render(scene.K_color, scene.read_pose(i), scene.working_size)
+        write_depth(stage.path, i, result.depth)
+        write_labels(stage.path, i, result.label, result.confidence)
+        stage.record([i], time.perf_counter() - start)
+    return stage.finish(stage.timing())
 
 
 def refine(
@@ -133,38 +125,27 @@ def refine(
     from mapsam.refinement import refine_image
 
     stage.begin()
-    todo = _missing(stage.path, ids, with_confidence=False)
+    todo = stage.todo(ids)
     if not todo and stage.complete:
         return stage.summary
-    totals: dict[str, float] = {}
-    prompts = 0
-
-    def work(todo: list[int]) -> None:
-        nonlocal prompts
-        for i in progress(todo, f"{scene.name}: refine"):
-            conf = None
-            if refine_cfg.confidence_threshold is not None:
-                conf = read_confidence(pseudo_dir, i)
-            result = refine_image(
-                segmenter,
-                rgb_scene.read_rgb(i),
-                read_labels(pseudo_dir, i),
-                refine_cfg,
-                conf,
-                cache,
-            )
-            for k, v in result.seconds.items():
-                totals[k] = totals.get(k, 0.0) + v
-            prompts += len(result.plans)
-            write_json(stage.path / "records" / f"{i}.json", {"frame": i, **result.record()})
-            write_labels(stage.path, i, result.labels)
-
-    summary = _timed(stage, todo, work)
-    n = max(len(todo), 1)
+    for i in progress(todo, f"{scene.name}: refine"):
+        start = time.perf_counter()
+        conf = None
+        if refine_cfg.confidence_threshold is not None:
+            conf = read_confidence(pseudo_dir, i)
+        result = refine_image(
+            segmenter, rgb_scene.read_rgb(i), read_labels(pseudo_dir, i), refine_cfg, conf, cache
+        )
+        write_json(stage.path / RECORDS_DIR / f"{i}.json", {"frame": i, **result.record()})
+        write_labels(stage.path, i, result.labels)
+        counts = {"prompt_count": len(result.plans), **result.seconds}
+        stage.record([i], time.perf_counter() - start, counts)
+    summary = stage.timing()
+    n = max(summary["frames_computed"], 1)
+    totals = stage.totals
+    summary["prompts_per_frame"] = totals.pop("prompt_count", 0) / n
     summary["ms_per_frame"] = {k: 1000 * v / n for k, v in totals.items()}
-    summary["prompts_per_frame"] = prompts / n
-    stage.finish(summary)
-    return summary
+    return stage.finish(summary)
 
 
 def evaluate(scene: Scene, ids: list[int], label_dirs: dict[str, Path]) -> dict[str, Any]:

@@ -102,7 +102,8 @@ def read_file(path: str | Path, trusted: bool = False) -> Any:
         if "Unsupported global" in str(e):
             raise InputError(
                 f"{path}: the checkpoint holds pickled Python objects besides weights; load it "
-                "only if you trust its source (--trust-checkpoint / trusted=True)"
+                "only if you trust its source: `mapsam segment`, `run` and `experiment` take "
+                "--trust-checkpoint (trusted=True in Python)"
             ) from None
         raise InputError(f"{path}: not a readable PyTorch checkpoint (corrupt file?)") from None
     except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:

@@ -72,6 +72,10 @@ def open_bag(path: Path) -> Iterator[AnyReader]:
             yield reader
     except (AnyReaderError, Rosbag1Error, Rosbag2Error) as e:
         raise InputError(f"{path}: not a readable ROS bag ({e})") from None
+    except UnicodeDecodeError:  # rosbags decodes a ROS 1 file's first line as its magic
+        raise InputError(
+            f"{path}: not a ROS bag (binary data where its header should be)"
+        ) from None
 
 
 def _size(image: np.ndarray) -> Size:

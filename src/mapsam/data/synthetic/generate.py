@@ -10,6 +10,7 @@ Three random streams come from the seed, so that the sensor noise never changes 
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,12 +38,13 @@ from mapsam.data.synthetic.style import (
 )
 from mapsam.data.synthetic.trajectory import TrajectoryConfig, make_trajectory
 from mapsam.errors import InputError
-from mapsam.io import read_json, write_json
+from mapsam.io import make_dirs, read_json, write_json
 from mapsam.progress import progress
 
 GENERATOR_VERSION = "1.0"
 """Bumped whenever the same recipe would give different bytes."""
 RECIPE_FILE = "recipe.json"
+GENERATOR = "mapsam.data.synthetic"
 MIN_SIDE, MAX_SIDE = 16, 4096
 ROOM_WEIGHTS = {
     "bedroom": 0.25,
@@ -86,6 +88,28 @@ def _check_inputs(frames: int, color_size, depth_size) -> tuple[Size, Size]:
             "(the two cameras share one field of view)"
         )
     return sizes[0], sizes[1]
+
+
+def check_target(out: Path, overwrite: bool = False) -> None:
+    """A scene goes only into a new or empty folder, or, with ``overwrite``, over a scene this
+    generator made, which is then replaced whole: an older scene's frames never mix with the
+    new ones, and nothing the generator did not make is deleted."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: is a file; a scene is a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not overwrite:
+        raise InputError(
+            f"{out}: already holds files; choose a new folder, or give --overwrite to replace "
+            "the generated scene there whole"
+        )
+    recipe = out / RECIPE_FILE
+    made_here = recipe.is_file() and read_json(recipe, "scene recipe").get("generator") == GENERATOR
+    if not made_here:
+        raise InputError(
+            f"{out}: not a scene this generator made (no {RECIPE_FILE} of {GENERATOR}); "
+            "--overwrite does not delete it: remove it yourself or choose another folder"
+        )
 
 
 @dataclass
@@ -264,7 +288,7 @@ class SceneJob:
     def recipe(self) -> dict[str, Any]:
         spec = self.spec
         return {
-            "generator": "mapsam.data.synthetic",
+            "generator": GENERATOR,
             "generator_version": GENERATOR_VERSION,
             "domain": spec.style.name,
             "seed": int(spec.seed),
@@ -341,6 +365,7 @@ def generate_scene(
     color_ext: str = "jpg",
     workers: int = 1,
     show_progress: bool = True,
+    overwrite: bool = False,
 ) -> Path:
     """Render one synthetic scene into ``out_dir`` (ScanNet layout) and return its path.
 
@@ -348,6 +373,8 @@ def generate_scene(
     is a :class:`DomainStyle`. ``depth_size`` defaults to ``color_size``; when they differ each
     image gets its own intrinsics (both cameras share the pose and the field of view).
     ``workers`` > 1 renders frames in that many processes (same bytes as one).
+    ``out_dir`` must be new or empty, or with ``overwrite`` a generated scene (see
+    :func:`check_target`).
     """
     style = get_style(domain)
     color_size, depth_size = _check_inputs(frames, color_size, depth_size or color_size)
@@ -358,6 +385,10 @@ def generate_scene(
     if workers < 1:
         raise InputError(f"workers must be at least 1, got {workers}")
     out = Path(out_dir)
+    check_target(out, overwrite)
+    if out.is_dir() and overwrite:
+        shutil.rmtree(out)
+    make_dirs(out)
     spec = SceneSpec(
         style, int(seed), int(frames), color_size, depth_size, bool(noise), room_type, color_ext
     )
@@ -406,17 +437,23 @@ def regenerate(recipe_path: str | Path, out_dir: str | Path, show_progress: bool
     )
 
 
-def generate_scenes(cfg: GenerateConfig, out_dir: str | Path, workers: int = 1) -> list[Path]:
-    """The ``mapsam generate`` run: ``cfg.scenes`` scenes named ``<domain>_<i>`` in ``out_dir``."""
+def generate_scenes(
+    cfg: GenerateConfig, out_dir: str | Path, workers: int = 1, overwrite: bool = False
+) -> list[Path]:
+    """The ``mapsam generate`` run: ``cfg.scenes`` scenes named ``<domain>_<i>`` in ``out_dir``
+    (each scene folder new or empty, or replaced whole with ``overwrite``)."""
     get_style(cfg.domain)
     if cfg.scenes < 1:
         raise InputError(f"scenes must be at least 1, got {cfg.scenes}")
     _check_inputs(cfg.frames, cfg.color_size, cfg.depth_size)
     out = Path(out_dir)
+    targets = [out / f"{cfg.domain}_{i:04d}" for i in range(cfg.scenes)]
+    for target in targets:
+        check_target(target, overwrite)  # every scene before the first is written
     paths = []
-    for i in range(cfg.scenes):
+    for i, target in enumerate(targets):
         path = generate_scene(
-            out / f"{cfg.domain}_{i:04d}",
+            target,
             domain=cfg.domain,
             frames=cfg.frames,
             seed=scene_seed(cfg.seed, i),
@@ -425,6 +462,7 @@ def generate_scenes(cfg: GenerateConfig, out_dir: str | Path, workers: int = 1) 
             noise=cfg.noise,
             room_type=cfg.room_type,
             workers=workers,
+            overwrite=overwrite,
         )
         if cfg.preview:
             from mapsam.data.synthetic.preview import write_preview

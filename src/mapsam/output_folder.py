@@ -1,0 +1,152 @@
+"""Output folders that mapsam owns: a marker with the folder's identity, one writer at a time.
+
+mapsam writes into a folder only when it created it, or when the folder carries its marker
+(``.mapsam.json``: the kind of folder, a random id, when it was made). A non-empty folder
+without the marker holds someone else's files, and is refused rather than written over. While
+a command writes, it holds an exclusive lock (``.mapsam.lock``: an ``flock`` on the file, which
+names the holding process): a second command on the same folder stops with an error naming the
+holder. The kernel drops the lock when its process dies, so a lock left by a kill is stale and
+is taken over; so are the temporary files such a kill left behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import fcntl
+import json
+import os
+import shlex
+import sys
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mapsam.errors import InputError
+from mapsam.io import make_dirs, output_error, read_json, remove_stale_temporaries, write_json
+
+MARKER_FILE = ".mapsam.json"
+LOCK_FILE = ".mapsam.lock"
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _is_json_object(path: Path) -> bool:
+    try:
+        return isinstance(json.loads(path.read_text()), dict)
+    except (OSError, ValueError):
+        return False
+
+
+def claim(folder: str | Path, kind: str, legacy_record: str | None = None) -> dict[str, Any]:
+    """Make ``folder`` (or take it over) as a mapsam ``kind`` folder; returns its marker.
+
+    Refuses a file, a folder of another kind, and a non-empty folder without the marker, unless
+    it holds ``legacy_record`` (the record file of a folder an older mapsam made, no marker yet).
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{folder}: is a file; the output must be a folder")
+    marker = folder / MARKER_FILE
+    if marker.is_file():
+        record = read_json(marker, "mapsam folder marker")
+        if record.get("kind") != kind:
+            raise InputError(
+                f"{folder}: a mapsam {record.get('kind')} folder, not a {kind} folder; "
+                "choose another folder"
+            )
+        return record
+    if folder.is_dir() and any(folder.iterdir()):
+        if legacy_record is None or not _is_json_object(folder / legacy_record):
+            raise InputError(
+                f"{folder}: not empty and not a mapsam {kind} folder (no {MARKER_FILE}); mapsam "
+                "does not write over files it did not make: choose a new or empty folder"
+            )
+        print(f"notice: {folder}: taken over as a {kind} folder (made by an older mapsam)",
+              file=sys.stderr)  # fmt: skip
+    make_dirs(folder)
+    record = {"kind": kind, "id": uuid.uuid4().hex, "created": _now()}
+    write_json(marker, record)
+    return record
+
+
+class FolderLock:
+    """An exclusive lock on a folder, held from :meth:`acquire` to :meth:`release`."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_FILE
+        self._fd: int | None = None
+
+    def _open_locked(self) -> int:
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as e:
+                raise output_error(self.path, e) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise InputError(
+                    f"{self.folder}: in use by process {holder.get('pid', '?')} "
+                    f"({holder.get('command', 'mapsam')}, since {holder.get('started', '?')}); "
+                    "wait for it to finish or write into another folder"
+                ) from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False  # its holder released and removed it between our open and flock
+            if same:
+                return fd
+            os.close(fd)
+
+    def acquire(self) -> FolderLock:
+        fd = self._open_locked()
+        stale = _read_holder(fd)
+        if stale.get("pid"):
+            print(
+                f"notice: {self.path}: taking over the lock of process {stale['pid']}, "
+                "which stopped without releasing it",
+                file=sys.stderr,
+            )
+        holder = {"pid": os.getpid(), "command": shlex.join(sys.argv)[:200], "started": _now()}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(holder).encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        self.path.unlink(missing_ok=True)
+        os.close(self._fd)
+        self._fd = None
+
+
+def _read_holder(fd: int) -> dict[str, Any]:
+    try:
+        record = json.loads(os.pread(fd, 4096, 0) or b"{}")
+    except ValueError:
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+@contextlib.contextmanager
+def owned_folder(
+    folder: str | Path, kind: str, legacy_record: str | None = None
+) -> Iterator[dict[str, Any]]:
+    """Claim ``folder`` (see :func:`claim`), lock it, and clear temporary files a killed run
+    left in it; yields the marker. The lock is released when the block ends."""
+    claim(folder, kind, legacy_record)
+    lock = FolderLock(folder).acquire()
+    try:
+        marker = claim(folder, kind, legacy_record)  # again, now that no one else writes
+        remove_stale_temporaries(folder)
+        yield marker
+    finally:
+        lock.release()
