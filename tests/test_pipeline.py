@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
+import numpy as np
 import pytest
 
+from conftest import write_tiny_scene
+from mapsam.adaptation.sequence import labels_from_run
+from mapsam.cli import main
+from mapsam.data import Scene
 from mapsam.errors import InputError
+from mapsam.io import read_single_channel, write_image
+from mapsam.output_folder import FolderLock
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.layout import SceneRun
 from mapsam.pipeline.run import run_pipeline
@@ -115,6 +123,11 @@ def test_interrupted_run_resumes_to_the_same_metrics(tiny_inputs, clean_run, tmp
     assert len(list(out.refined(0.1, RefineConfig(), SIZE).glob("*.png"))) == 1
     resumed = run_pipeline([scene], tmp_path / "resumed", config(ckpt))
     assert resumed["scenes"][scene.name]["evaluation"] == clean["scenes"][scene.name]["evaluation"]
+    # the timings cover every frame, the one refined before the interruption included
+    timings = resumed["scenes"][scene.name]["timings"]
+    rendered = resumed["scenes"][scene.name]["frames"]["rendered"]
+    assert timings["refine"]["frames_computed"] == rendered == 4
+    assert timings["refine"]["seconds"] > 0 and timings["refine"]["prompts_per_frame"] > 0
 
 
 def test_scene_without_gt_runs_and_skips_evaluation(tiny_inputs, tmp_path, capsys):
@@ -139,3 +152,103 @@ def test_missing_checkpoint_or_model_stops_before_any_work(tiny_inputs, tmp_path
     with pytest.raises(InputError, match="scene folder not found"):
         run_pipeline([tmp_path / "missing"], tmp_path / "c", config(ckpt))
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+# -- what a hostile user does to run folders and scenes -------------------------------------------
+
+
+def test_run_never_writes_over_files_it_did_not_make(tiny_inputs, clean_run, tmp_path, capsys):
+    scene, ckpt = tiny_inputs
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "metrics.json").write_text("my numbers")
+    args = ["run", str(scene), "--checkpoint", str(ckpt), "--size", "80x60", "--device", "cpu"]
+    assert main([*args, "--out", str(theirs)]) == 2
+    assert "not a mapsam run folder" in capsys.readouterr().err
+    assert sorted(p.name for p in theirs.iterdir()) == ["metrics.json"]
+    assert (theirs / "metrics.json").read_text() == "my numbers"
+    # in a run folder, a stage-named folder that mapsam did not write is left alone
+    run = tmp_path / "run"
+    shutil.copytree(clean_run[0], run)
+    mine = SceneRun(run, scene.name).map(0.2)
+    mine.mkdir()
+    (mine / "map.npz").write_bytes(b"my map")
+    cfg = config(ckpt)
+    cfg.map.voxel_size = 0.2
+    with pytest.raises(InputError, match=r"map_20cm: holds files but no stage\.json"):
+        run_pipeline([scene], run, cfg)
+    assert (mine / "map.npz").read_bytes() == b"my map"
+
+
+def test_a_rerun_with_new_settings_never_leaves_old_metrics(tiny_inputs, clean_run, tmp_path,
+                                                            monkeypatch, capsys):  # fmt: skip
+    scene, ckpt = tiny_inputs
+    run = tmp_path / "run"
+    shutil.copytree(clean_run[0], run)
+    lock = FolderLock(run).acquire()  # another command holds the folder
+    try:
+        with pytest.raises(InputError, match=f"in use by process {os.getpid()}"):
+            run_pipeline([scene], run, config(ckpt))
+    finally:
+        lock.release()
+    import mapsam.refinement as refinement
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(refinement, "refine_image", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline([scene], run, config(ckpt, preset="erd"))
+    assert "settings differ from the last run here (refine)" in capsys.readouterr().err
+    assert json.loads((run / "config.json").read_text())["refine"]["preset"] == "erd"
+    assert not (run / "metrics.json").exists(), "no metrics of other settings beside config.json"
+    assert main(["report", str(run)]) == 2
+
+
+def test_a_changed_scene_recomputes_the_stages_that_read_it(tiny_inputs, tmp_path, monkeypatch):
+    scene, ckpt = tiny_inputs
+    copy = tmp_path / "data" / scene.name
+    shutil.copytree(scene, copy)
+    run, cfg = tmp_path / "run", config(ckpt)
+    cfg.frames.every = 5  # two frames rendered and refined: four runs follow
+    run_pipeline([copy], run, cfg)
+    out = SceneRun(run, scene.name)
+    folders = {
+        "deeplab": out.deeplab,
+        "map": out.map(0.1),
+        "pseudo": out.pseudo(0.1),
+        "refined": out.refined(0.1, RefineConfig(), SIZE),
+    }
+
+    def keys():
+        return {k: json.loads((d / "stage.json").read_text())["key"] for k, d in folders.items()}
+
+    first = keys()
+    depth = copy / "depth" / "0.png"  # a fixed depth image: the map and what follows it
+    write_image(depth, read_single_channel(depth, (np.uint16,), "depth") // 2)
+    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", None)
+    run_pipeline([copy], run, cfg)
+    monkeypatch.undo()
+    second = keys()
+    assert second["deeplab"] == first["deeplab"]
+    assert all(second[k] != first[k] for k in ("map", "pseudo", "refined"))
+    (copy / "color" / "3.jpg").replace(copy / "color" / "0.jpg")  # a replaced colour image
+    shutil.copy(copy / "color" / "0.jpg", copy / "color" / "3.jpg")
+    again = run_pipeline([copy], run, cfg)
+    assert all(keys()[k] != second[k] for k in folders)
+    fresh = run_pipeline([copy], tmp_path / "fresh", cfg)
+    assert again["scenes"][scene.name]["evaluation"] == fresh["scenes"][scene.name]["evaluation"]
+
+
+def test_labels_from_a_run_are_found_by_scene_id_not_folder_name(tiny_inputs, clean_run, tmp_path):
+    scene, _ = tiny_inputs
+    run, result = clean_run
+    refined = run / result["scenes"][scene.name]["dirs"]["refined"]
+    assert labels_from_run(run, Scene(scene, size=SIZE), "refined") == refined
+    renamed = tmp_path / "renamed"
+    shutil.copytree(scene, renamed)
+    assert labels_from_run(run, Scene(renamed, size=SIZE), "refined") == refined
+    other_room = tmp_path / scene.name  # the generator's name, another room
+    write_tiny_scene(other_room, n=10, size=SIZE)
+    with pytest.raises(InputError, match=r"no outputs of scene .* holds another scene \(id"):
+        labels_from_run(run, Scene(other_room, size=SIZE), "refined")
