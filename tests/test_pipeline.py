@@ -242,8 +242,8 @@ def test_a_changed_scene_recomputes_the_stages_that_read_it(tiny_inputs, tmp_pat
 
 def test_labels_from_a_run_are_found_by_scene_id_not_folder_name(tiny_inputs, clean_run, tmp_path):
     scene, _ = tiny_inputs
-    run, result = clean_run
-    refined = run / result["scenes"][scene.name]["dirs"]["refined"]
+    run = clean_run[0]  # its last run's metrics (other tests run other strategies in it)
+    refined = run / json.loads(SceneRun(run, scene.name).metrics.read_text())["dirs"]["refined"]
     assert labels_from_run(run, Scene(scene, size=SIZE), "refined") == refined
     renamed = tmp_path / "renamed"
     shutil.copytree(scene, renamed)
