@@ -167,6 +167,13 @@ def test_run_never_writes_over_files_it_did_not_make(tiny_inputs, clean_run, tmp
     assert "not a mapsam run folder" in capsys.readouterr().err
     assert sorted(p.name for p in theirs.iterdir()) == ["metrics.json"]
     assert (theirs / "metrics.json").read_text() == "my numbers"
+    file = theirs / "metrics.json"  # a file where the run folder should be
+    assert main([*args, "--out", str(file)]) == 2
+    assert "is a file; the output must be a folder" in capsys.readouterr().err
+    segment = ["segment", str(scene), "--checkpoint", str(ckpt), "--size", "80x60"]
+    assert main([*segment, "--out", str(file / "labels")]) == 2
+    assert "a file stands where a folder is expected" in capsys.readouterr().err
+    assert (theirs / "metrics.json").read_text() == "my numbers"
     # in a run folder, a stage-named folder that mapsam did not write is left alone
     run = tmp_path / "run"
     shutil.copytree(clean_run[0], run)

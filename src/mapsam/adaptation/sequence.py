@@ -279,6 +279,7 @@ def adapt_sequence(
                 "adapt": to_dict(cfg),
                 "position": k,
                 "scene": str(scene.root.resolve()),
+                "scene_id": scene_id(scene),
                 "labels": str(label_dir.resolve()),
                 "init": str(weights.resolve()),
                 "replay_frames": len(pool),

@@ -54,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args, to_dict
     from mapsam.device import pick_device, seed_everything
     from mapsam.io import write_json
+    from mapsam.output_folder import owned_folder
     from mapsam.progress import progress
     from mapsam.refinement.backends import build_segmenter
     from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
@@ -65,28 +66,31 @@ def run(args: argparse.Namespace) -> int:
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(args.checkpoint, device=device)
     sam = build_segmenter(run_cfg.sam) if cfg.labels == "refined" else None
-    loop = OnlineLoop(ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device)
     out = Path(args.out)
-    rounds: list[dict] = []
-    frames = itertools.islice(source, args.max_frames)
-    total = min(len(source), args.max_frames or len(source))
-    for frame in progress(frames, "online", total=total, status=loop.status.line):
-        done = loop.status.rounds_done
-        loop.push(frame)
-        if loop.status.rounds_done > done:
-            rounds.append(loop.status.to_dict())
-    status = loop.close()
-    save_checkpoint(out / "model.pt", loop.model, ckpt.backbone, to_dict(run_cfg), status.to_dict())
-    loop.map.save(out / "map.npz")
-    loop.map.to_mesh().write_ply(out / "mesh.ply")
-    record = {
-        "source": str(Path(args.source).resolve()),
-        "checkpoint": str(Path(args.checkpoint).resolve()),
-        "config": to_dict(run_cfg),
-        "status": status.to_dict(),
-        "rounds": rounds,
-    }
-    write_json(out / "online.json", record)
+    with owned_folder(out, "online"):
+        loop = OnlineLoop(ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device)
+        rounds: list[dict] = []
+        frames = itertools.islice(source, args.max_frames)
+        total = min(len(source), args.max_frames or len(source))
+        for frame in progress(frames, "online", total=total, status=loop.status.line):
+            done = loop.status.rounds_done
+            loop.push(frame)
+            if loop.status.rounds_done > done:
+                rounds.append(loop.status.to_dict())
+        status = loop.close()
+        save_checkpoint(
+            out / "model.pt", loop.model, ckpt.backbone, to_dict(run_cfg), status.to_dict()
+        )
+        loop.map.save(out / "map.npz")
+        loop.map.to_mesh().write_ply(out / "mesh.ply")
+        record = {
+            "source": str(Path(args.source).resolve()),
+            "checkpoint": str(Path(args.checkpoint).resolve()),
+            "config": to_dict(run_cfg),
+            "status": status.to_dict(),
+            "rounds": rounds,
+        }
+        write_json(out / "online.json", record)
     print(status.line())
     print(
         f"{status.frames_while_training} of {status.frames_in} frames came in while a round "
