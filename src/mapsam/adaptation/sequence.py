@@ -34,7 +34,6 @@ from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_json
-from mapsam.output_folder import owned_folder
 from mapsam.pipeline.layout import METRICS_FILE as PIPELINE_METRICS
 from mapsam.pipeline.layout import SceneRun
 from mapsam.pipeline.stage_dir import is_complete
@@ -253,66 +252,65 @@ def adapt_sequence(
         },
         "steps": [],
     }
-    with owned_folder(root, ADAPT_KIND, legacy_record=METRICS_FILE):
-        earlier: list[list[LabelledFrame]] = []
-        weights = Path(checkpoint)
-        for k, scene in enumerate(scenes):
-            start = time.perf_counter()
-            if labeller is not None:
-                label_dir = labeller(scene.root, model, weights)
-            else:
-                label_dir = labels_from_run(cfg.labels_from, scene, cfg.labels)
-            split = split_scene(scene, label_dir)
-            if len(split.train) < cfg.train.batch_size:
-                raise InputError(
-                    f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
-                    f"(frames before the validation part); adapting needs at least "
-                    f"{cfg.train.batch_size} (the batch size)"
-                )
-            current = scene_frames(scene, split.train, label_dir)
-            pool = replay_pool(earlier, source_frames, cfg.replay)
-            dataset = SegmentationDataset(current + pool, cfg.augment, seed=cfg.train.seed)
-            plan = mixed_plan(len(current), len(pool), cfg.replay.mix, cfg.train.seed, k)
-            before = score(model, val_sets[scene.name], device)
-            target = checkpoint_path(root, k, scene.name)
-            run_record = {
-                "adapt": to_dict(cfg),
-                "position": k,
-                "scene": str(scene.root.resolve()),
-                "scene_id": scene_id(scene),
-                "labels": str(label_dir.resolve()),
-                "init": str(weights.resolve()),
-                "replay_frames": len(pool),
-            }
-            result = fit(
-                model, dataset, cfg.train, ckpt.backbone, target, plan=plan, run_config=run_record
+    earlier: list[list[LabelledFrame]] = []
+    weights = Path(checkpoint)
+    for k, scene in enumerate(scenes):
+        start = time.perf_counter()
+        if labeller is not None:
+            label_dir = labeller(scene.root, model, weights)
+        else:
+            label_dir = labels_from_run(cfg.labels_from, scene, cfg.labels)
+        split = split_scene(scene, label_dir)
+        if len(split.train) < cfg.train.batch_size:
+            raise InputError(
+                f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
+                f"(frames before the validation part); adapting needs at least "
+                f"{cfg.train.batch_size} (the batch size)"
             )
-            step = {
-                "scene": scene.name,
-                "position": k,
-                "labels": str(label_dir),
-                "train_frames": len(current),
-                "replay_frames": len(pool),
-                "val_frames": len(split.val),
-                "label_miou": score_labels(current),
-                "before": before,
-                "after": score(model, val_sets[scene.name], device),
-                "loss": [h["loss"] for h in result.history],
-                "train_seconds": sum(h["train_seconds"] for h in result.history),
-                "seconds": time.perf_counter() - start,
-                "checkpoint": str(target.relative_to(root)),
-            }
-            record["steps"].append(step)
-            record["summary"] = summarize(record)
-            write_json(root / METRICS_FILE, record)
-            if on_scene is not None:
-                on_scene(step)
-            earlier.append(current)
-            weights = target
-        record["final"] = {
-            "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
-            "source_val": score(model, source_val_frames, device),
+        current = scene_frames(scene, split.train, label_dir)
+        pool = replay_pool(earlier, source_frames, cfg.replay)
+        dataset = SegmentationDataset(current + pool, cfg.augment, seed=cfg.train.seed)
+        plan = mixed_plan(len(current), len(pool), cfg.replay.mix, cfg.train.seed, k)
+        before = score(model, val_sets[scene.name], device)
+        target = checkpoint_path(root, k, scene.name)
+        run_record = {
+            "adapt": to_dict(cfg),
+            "position": k,
+            "scene": str(scene.root.resolve()),
+            "scene_id": scene_id(scene),
+            "labels": str(label_dir.resolve()),
+            "init": str(weights.resolve()),
+            "replay_frames": len(pool),
         }
+        result = fit(
+            model, dataset, cfg.train, ckpt.backbone, target, plan=plan, run_config=run_record
+        )
+        step = {
+            "scene": scene.name,
+            "position": k,
+            "labels": str(label_dir),
+            "train_frames": len(current),
+            "replay_frames": len(pool),
+            "val_frames": len(split.val),
+            "label_miou": score_labels(current),
+            "before": before,
+            "after": score(model, val_sets[scene.name], device),
+            "loss": [h["loss"] for h in result.history],
+            "train_seconds": sum(h["train_seconds"] for h in result.history),
+            "seconds": time.perf_counter() - start,
+            "checkpoint": str(target.relative_to(root)),
+        }
+        record["steps"].append(step)
         record["summary"] = summarize(record)
         write_json(root / METRICS_FILE, record)
+        if on_scene is not None:
+            on_scene(step)
+        earlier.append(current)
+        weights = target
+    record["final"] = {
+        "scenes": {n: score(model, v, device) for n, v in val_sets.items()},
+        "source_val": score(model, source_val_frames, device),
+    }
+    record["summary"] = summarize(record)
+    write_json(root / METRICS_FILE, record)
     return record

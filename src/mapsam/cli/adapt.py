@@ -41,9 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.config import AdaptConfig
-    from mapsam.adaptation.sequence import FIGURE_FILE, METRICS_FILE, adapt_sequence
+    from mapsam.adaptation.sequence import ADAPT_KIND, FIGURE_FILE, METRICS_FILE, adapt_sequence
     from mapsam.config import from_args
     from mapsam.io import write_bytes, write_text
+    from mapsam.output_folder import owned_folder
     from mapsam.report.adaptation import adaptation_figure, adaptation_table
 
     cfg = from_args(AdaptConfig, args)
@@ -58,12 +59,13 @@ def run(args: argparse.Namespace) -> int:
         )
 
     out = Path(args.out)
-    result = adapt_sequence(
-        args.scenes, args.checkpoint, out, cfg, args.source_scenes, args.source_val, report
-    )
-    runs = {cfg.labels: result}
-    write_bytes(out / FIGURE_FILE, adaptation_figure(runs))
-    write_text(out / "adapt.md", adaptation_table(runs) + f"\n![adaptation]({FIGURE_FILE})\n")
+    with owned_folder(out, ADAPT_KIND, legacy_record=METRICS_FILE):
+        result = adapt_sequence(
+            args.scenes, args.checkpoint, out, cfg, args.source_scenes, args.source_val, report
+        )
+        runs = {cfg.labels: result}
+        write_bytes(out / FIGURE_FILE, adaptation_figure(runs))
+        write_text(out / "adapt.md", adaptation_table(runs) + f"\n![adaptation]({FIGURE_FILE})\n")
     s = result["summary"]
     print(
         f"mean val mIoU: source model {s['mean_source_model']:.1f}, after adapting "
