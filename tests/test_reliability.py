@@ -281,3 +281,39 @@ def test_an_owned_folder_clears_temporaries_of_dead_processes_only(tmp_path):
     with owned_folder(folder, "run"):
         pass
     assert not stale.exists() and live.exists()
+
+
+# 1, 9. a stage folder whose settings changed, interrupted and resumed ----------------------------
+
+
+def test_a_stale_stage_is_replaced_frame_by_frame_and_its_time_summed(tmp_path, monkeypatch):
+    from mapsam.io import write_text
+    from mapsam.pipeline import stage_dir
+    from mapsam.pipeline.stage_dir import StageDir
+
+    monkeypatch.setattr(stage_dir, "FLUSH_SECONDS", 0.0)  # record every frame at once
+    folder = tmp_path / "stage"
+
+    def stage(version: int) -> StageDir:
+        return StageDir(folder, {"v": version}, lambda i: [folder / f"{i}.txt"])
+
+    old = stage(1)
+    old.begin()
+    for i in (0, 1, 2):
+        write_text(folder / f"{i}.txt", "old")
+        old.record([i], 1.0)
+    old.finish(old.timing())
+    write_text(folder / "notes.txt", "mine")
+    new = stage(2)
+    assert not new.begin()
+    assert all((folder / f"{i}.txt").read_text() == "old" for i in (0, 1, 2)), "nothing deleted"
+    write_text(folder / "0.txt", "new")
+    new.record([0], 0.5)  # ... and the process is killed here
+    resumed = stage(2)
+    assert not resumed.begin() and resumed.todo([0, 1]) == [1]
+    write_text(folder / "1.txt", "new")
+    resumed.record([1], 0.25)
+    timing = resumed.finish(resumed.timing())
+    assert timing == {"frames_computed": 2, "seconds": 0.75, "seconds_per_frame": 0.375}
+    assert sorted(p.name for p in folder.glob("*.txt")) == ["0.txt", "1.txt", "notes.txt"]
+    assert (folder / "1.txt").read_text() == "new", "frame 2 was stale and mapsam's: removed"

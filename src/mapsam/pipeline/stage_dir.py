@@ -55,6 +55,8 @@ class StageDir:
         self.key = params_key(params)
         self.frame_files = frame_files
         self._state: dict[str, Any] | None = None
+        self._done: set[int] = set()  # frames computed under these parameters
+        self._written: set[int] = set()  # frames whose files mapsam wrote here, any parameters
         self._flushed = 0.0
 
     def _record(self) -> dict[str, Any] | None:
@@ -72,6 +74,7 @@ class StageDir:
         rec = self._record()
         if rec is not None and rec.get("key") == self.key:
             self._state = rec
+            self._done, self._written = set(rec.get("done", [])), set(rec.get("written", []))
             return bool(rec.get("complete"))
         if rec is None and self.path.is_dir() and any(self.path.iterdir()):
             raise InputError(
@@ -79,13 +82,12 @@ class StageDir:
                 "will not replace them; move them out of the run folder"
             )
         make_dirs(self.path)
-        written = set((rec or {}).get("written", [])) | set((rec or {}).get("done", []))
+        old = rec or {}
+        self._done, self._written = set(), set(old.get("written", [])) | set(old.get("done", []))
         self._state = {
             "key": self.key,
             "complete": False,
             "params": self.params,
-            "done": [],
-            "written": sorted(written),
             "seconds": 0.0,
             "totals": {},
         }
@@ -93,22 +95,22 @@ class StageDir:
         return False
 
     def _write(self) -> None:
+        self._state.update(done=sorted(self._done), written=sorted(self._written))
         write_json(self.path / STAGE_FILE, self._state)
         self._flushed = time.perf_counter()
 
     def todo(self, ids: Iterable[int]) -> list[int]:
         """The frames of ``ids`` not computed under these parameters (or whose files are gone)."""
-        done = set(self._state.get("done", []))
         files = self.frame_files or (lambda i: ())
-        return [i for i in ids if i not in done or not all(f.exists() for f in files(i))]
+        return [i for i in ids if i not in self._done or not all(f.exists() for f in files(i))]
 
     def record(
         self, ids: Iterable[int], seconds: float, totals: dict[str, float] | None = None
     ) -> None:
         """Frames ``ids`` are written, in ``seconds``; ``totals`` add up per-stage counters."""
         state = self._state
-        state["done"] = sorted(set(state["done"]) | set(ids))
-        state["written"] = sorted(set(state["written"]) | set(ids))
+        self._done.update(ids)
+        self._written.update(ids)
         state["seconds"] += seconds
         for k, v in (totals or {}).items():
             state["totals"][k] = state["totals"].get(k, 0.0) + v
@@ -117,7 +119,7 @@ class StageDir:
 
     def timing(self) -> dict[str, Any]:
         """Frames computed under these parameters and their time, over every session."""
-        n, seconds = len(self._state["done"]), self._state["seconds"]
+        n, seconds = len(self._done), self._state["seconds"]
         return {
             "frames_computed": n,
             "seconds": seconds,
@@ -130,15 +132,14 @@ class StageDir:
 
     def finish(self, summary: dict[str, Any] | None = None) -> dict[str, Any]:
         """Mark complete with ``summary``; removes stale frames' files (see the module)."""
-        state = self._state
-        stale = set(state["written"]) - set(state["done"])
         if self.frame_files is not None:
-            for i in stale:
+            for i in self._written - self._done:
                 for f in self.frame_files(i):
                     f.unlink(missing_ok=True)
-        state.update(written=state["done"], complete=True, summary=summary or {})
+        self._written = set(self._done)
+        self._state.update(complete=True, summary=summary or {})
         self._write()
-        return state["summary"]
+        return self._state["summary"]
 
     @property
     def summary(self) -> dict[str, Any]:
