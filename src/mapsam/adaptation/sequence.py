@@ -27,6 +27,7 @@ from torch import nn
 from mapsam.adaptation.config import AdaptConfig
 from mapsam.adaptation.replay import mixed_plan, replay_pool
 from mapsam.config import from_args, to_dict
+from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import label_path
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames, split_valid
@@ -34,7 +35,9 @@ from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_json
+from mapsam.pipeline.layout import METRICS_FILE as PIPELINE_METRICS
 from mapsam.pipeline.layout import SceneRun
+from mapsam.pipeline.stage_dir import is_complete
 from mapsam.segmentation.bn_domains import (
     BNState,
     apply_bn_state,
@@ -52,6 +55,8 @@ from mapsam.segmentation.dataset import (
 from mapsam.segmentation.inference import Segmenter, evaluate
 from mapsam.segmentation.train import fit
 
+ADAPT_KIND = "adapt"
+"""The kind of folder ``mapsam adapt`` owns (see mapsam.output_folder)."""
 METRICS_FILE = "adapt.json"
 MODEL_FILE = "model.pt"
 """The sequential run's final network, with batch-norm statistics per domain."""
@@ -130,7 +135,8 @@ class SceneLabeller:
         self._sam = None
 
     def __call__(self, scene_dir: Path, model: nn.Module, weights: Path) -> Path:
-        from mapsam.pipeline.run import Models, file_sha256, run_scene
+        from mapsam.io import file_sha256
+        from mapsam.pipeline.run import Models, run_scene
         from mapsam.refinement.backends import build_segmenter
 
         if self._sam is None:
@@ -141,12 +147,37 @@ class SceneLabeller:
         return self.root / metrics["dirs"][self.labels]
 
 
-def labels_from_run(run_root: Path, scene_name: str, labels: str) -> Path:
-    """The label folder a finished ``mapsam run`` made for a scene."""
-    metrics = read_json(SceneRun(run_root, scene_name).metrics, f"{scene_name}'s pipeline metrics")
-    folder = Path(run_root) / metrics["dirs"][labels]
+def labels_from_run(run_root: Path, scene: Scene, labels: str) -> Path:
+    """The label folder a finished ``mapsam run`` made for ``scene``, found by the scene's id
+    (its folder name only says where to look first: another room may share it)."""
+    run_root = Path(run_root)
+    want = scene_id(scene)
+    own = SceneRun(run_root, scene.name).metrics
+    candidates = [own, *sorted(p for p in run_root.glob(f"*/{PIPELINE_METRICS}") if p != own)]
+    found = {p: read_json(p, "pipeline metrics") for p in candidates if p.is_file()}
+    if not found:
+        raise InputError(f"{own}: {scene.name}'s pipeline metrics not found")
+    metrics = next((m for m in found.values() if m.get("scene_id") == want), None)
+    if metrics is None:
+        same_name = found.get(own)
+        note = (
+            f"; {own.parent} holds another scene (id {same_name.get('scene_id', 'not recorded')})"
+            if same_name
+            else ""
+        )
+        raise InputError(
+            f"{run_root}: no outputs of scene {scene.root} (id {want}){note}; "
+            "run `mapsam run` on this scene first"
+        )
+    folder = run_root / metrics["dirs"][labels]
     if not folder.is_dir():
-        raise InputError(f"{folder}: {labels} label folder of {scene_name} not found")
+        raise InputError(f"{folder}: {labels} label folder of {scene.name} not found")
+    key = metrics.get("keys", {}).get(labels)
+    if key is not None and not is_complete(folder, key):
+        raise InputError(
+            f"{folder}: changed since {run_root}'s metrics were written (a re-run that did not "
+            "finish?); finish it with `mapsam run` before adapting on its labels"
+        )
     return folder
 
 
@@ -270,7 +301,7 @@ def adapt_sequence(
         if labeller is not None:
             label_dir = labeller(scene.root, model, weights)
         else:
-            label_dir = labels_from_run(cfg.labels_from, scene.name, cfg.labels)
+            label_dir = labels_from_run(cfg.labels_from, scene, cfg.labels)
         split = split_scene(scene, label_dir)
         if len(split.train) < train_cfg.batch_size:
             raise InputError(
@@ -290,6 +321,7 @@ def adapt_sequence(
             "adapt": to_dict(cfg),
             "position": k,
             "scene": str(scene.root.resolve()),
+            "scene_id": scene_id(scene),
             "labels": str(label_dir.resolve()),
             "init": str(weights.resolve()),
             "replay_frames": len(pool),

@@ -52,7 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from mapsam.camera import format_size
     from mapsam.data.scannet import Scene
-    from mapsam.data.selection import select_frames
+    from mapsam.data.selection import require_frames, select_frames
+    from mapsam.output_folder import owned_folder
     from mapsam.segmentation.checkpoint import load_checkpoint
     from mapsam.segmentation.inference import Segmenter, segment_scene
 
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     segmenter = Segmenter(
         ckpt.model, args.device, args.fp16, args.batch_size, ckpt.bn_domains, args.bn_domain
     )
-    frames = select_frames(scene, every=args.every, read_gt=False).frames
+    frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
     record = {
         "checkpoint": str(ckpt.path),
         "backbone": ckpt.backbone,
@@ -69,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         "every": args.every,
         "bn_domain": segmenter.domain_for(scene),
     }
-    summary = segment_scene(segmenter, scene, args.out, frames, record=record)
+    with owned_folder(args.out, "segment"):
+        summary = segment_scene(segmenter, scene, args.out, frames, record=record)
     if args.json:
         print_json(summary)
         return 0

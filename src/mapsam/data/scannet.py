@@ -25,6 +25,7 @@ from mapsam import labels as nyu40
 from mapsam.camera import (
     Size,
     check_intrinsics,
+    check_intrinsics_fit,
     check_pose,
     invert_pose,
     is_finite_pose,
@@ -146,11 +147,13 @@ class Scene:
     # -- geometry -------------------------------------------------------------------------
     @functools.cached_property
     def K_color_native(self) -> np.ndarray:
-        return read_intrinsics(self.root / INTRINSIC_COLOR, "colour intrinsics")
+        K = read_intrinsics(self.root / INTRINSIC_COLOR, "colour intrinsics")
+        return check_intrinsics_fit(K, self.color_size, str(self.root / INTRINSIC_COLOR))
 
     @functools.cached_property
     def K_depth_native(self) -> np.ndarray:
-        return read_intrinsics(self.root / INTRINSIC_DEPTH, "depth intrinsics")
+        K = read_intrinsics(self.root / INTRINSIC_DEPTH, "depth intrinsics")
+        return check_intrinsics_fit(K, self.depth_size, str(self.root / INTRINSIC_DEPTH))
 
     @functools.cached_property
     def depth_to_color(self) -> np.ndarray | None:

@@ -35,6 +35,9 @@ class NetworkConfig:
         "reuse the labels of an earlier `mapsam segment`: its --out folder, or a folder of one "
         "such folder per scene (the network is then not run; no checkpoint needed)",
     )
+    trust_checkpoint: bool = option(
+        False, "allow a checkpoint that holds pickled Python objects (only files you trust)"
+    )
     batch_size: int = option(8, "frames per forward pass")
     bn_domain: str = option(
         "auto",

@@ -317,6 +317,13 @@ def stage_path(checkpoint: Path, stage: str) -> Path:
     return checkpoint.with_name(f"{checkpoint.stem}.{stage}{checkpoint.suffix}")
 
 
+def _head_record(record: dict[str, Any], stage_cfg: TrainConfig) -> dict[str, Any]:
+    """What determines the head stage: everything but the fine-tuning's own settings, so that
+    those can change after the head is trained without training it again."""
+    source = {k: v for k, v in record["source"].items() if k not in ("train", "augment")}
+    return {**record, "source": source, "stage": "head", "train": to_dict(stage_cfg)}
+
+
 def train_head(
     model: nn.Module,
     train_samples: Sequence[LabelledFrame],
@@ -375,7 +382,7 @@ def train_head(
             stage_cfg,
             cfg.backbone,
             checkpoint=stage_path(out, "head"),
-            run_config={**record, "stage": "head"},
+            run_config=_head_record(record, stage_cfg),
             on_epoch=None if on_epoch is None else lambda e: on_epoch({**e, "stage": "head"}),
             logits=lambda feats: head_logits(model, feats),
             evaluators=evaluators,
