@@ -4,7 +4,8 @@ Writes, per selected frame with a pose, ``DIR/<frame_id>.png`` (uint8 NYU40 argm
 fused distribution, 0 where no labelled surface is hit) and ``DIR/confidence/<frame_id>.png``
 (uint8, the label's posterior times 255, the layout ``mapsam segment`` uses), with --depth
 also ``DIR/depth/<frame_id>.png`` (uint16 millimetres); ``DIR/render.json`` records the run.
-Every pixel is cast at the scene's working size (``--size``, e.g. 1296x968).
+Every pixel is cast at the scene's working size (``--size``, e.g. 1296x968);
+``--smoothing-sigma`` blurs the rendered posterior before the argmax (the thesis' code: 1 px).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from __future__ import annotations
 import argparse
 
 from mapsam.cli.common import add_scene_arguments, print_json
+from mapsam.config import add_arguments
+from mapsam.mapping.config import RenderConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
     p.add_argument("--json", action="store_true", help="print the run record as one JSON object")
     add_scene_arguments(p)
+    add_arguments(p, RenderConfig)
     p.set_defaults(run=run)
 
 
@@ -32,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from mapsam.camera import format_size
+    from mapsam.config import from_args, to_dict
     from mapsam.data.label_folder import write_depth, write_labels
     from mapsam.data.scannet import Scene
     from mapsam.data.selection import select_frames
@@ -46,12 +51,13 @@ def run(args: argparse.Namespace) -> int:
     smap = SemanticMap.load(args.map, pick_device(args.device))
     scene = Scene(args.scene, size=args.size, label_map=args.label_map)
     out = Path(args.out)
+    render_cfg = from_args(RenderConfig, args)
     sel = select_frames(scene, every=args.every, read_gt=False)
     K, size = scene.K_color, scene.working_size
     hit = labelled = pixels = 0
     start = time.perf_counter()
     for i in progress(sel.frames, f"{scene.name}: render"):
-        r = smap.render(K, scene.read_pose(i), size)
+        r = smap.render(K, scene.read_pose(i), size, smoothing_sigma=render_cfg.smoothing_sigma)
         write_labels(out, i, r.label, r.confidence)
         if args.depth:
             write_depth(out, i, r.depth)
@@ -64,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         "scene": str(scene.root),
         "size": format_size(size),
         "every": args.every,
+        **to_dict(render_cfg),
         "frames": len(sel.frames),
         "skipped_pose": len(sel.skipped_pose),
         "hit_fraction": hit / pixels if pixels else None,

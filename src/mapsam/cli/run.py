@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def print_summary(result: dict) -> None:
     s = result["summary"]
+    rule = s.get("unknown", "miss")
+    print(f"mIoU with unknown predictions counted as: {rule}")
     print(f"{'scene':<24} {'DeepLab':>8} {'pseudo':>8} {'refined':>8} {'delta':>7}")
     for name, m in result["scenes"].items():
         ev = m["evaluation"]
@@ -37,10 +39,15 @@ def print_summary(result: dict) -> None:
         d, p, r = (ev[k]["miou"] for k in ("deeplab", "pseudo", "refined"))
         print(f"{name:<24} {d:8.2f} {p:8.2f} {r:8.2f} {r - p:+7.2f}")
     if s.get("evaluated_scenes"):
-        delta = s["refined_minus_pseudo"]
+        for name, row in s["protocols"].items():
+            delta = row["refined_minus_pseudo"]
+            print(
+                f"{'mean, ' + name:<24} {row['deeplab_miou']:8.2f} {row['pseudo_miou']:8.2f} "
+                f"{row['refined_miou']:8.2f} {delta['mean']:+7.2f} (std {delta['std']:.2f})"
+            )
+        cov = s["coverage"]
         print(
-            f"{'mean':<24} {s['deeplab_miou']:8.2f} {s['pseudo_miou']:8.2f} "
-            f"{s['refined_miou']:8.2f} {delta['mean']:+7.2f} (std {delta['std']:.2f})"
+            f"{'coverage %':<24} {cov['deeplab']:8.1f} {cov['pseudo']:8.1f} {cov['refined']:8.1f}"
         )
 
 

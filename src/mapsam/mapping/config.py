@@ -1,7 +1,8 @@
-"""Settings of the semantic TSDF map (defaults: Voxblox / Kimera-Semantics, DESIGN.md)."""
+"""Settings of the semantic TSDF map (defaults: Voxblox / Kimera-Semantics) and its rendering."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -88,3 +89,25 @@ class MapConfig:
             if not ok:
                 raise InputError(f"map config: {message}")
         return self
+
+
+@dataclass
+class RenderConfig:
+    """How a ray-cast frame becomes a pseudo-label; not part of the map (one map, any render)."""
+
+    smoothing_sigma: float = option(
+        0.0,
+        "Gaussian blur (pixels) of the rendered 40-class posterior before the argmax "
+        "(the thesis' code: 1; 0 = off)",
+    )
+
+    def __post_init__(self) -> None:
+        check_sigma(self.smoothing_sigma)
+
+
+def check_sigma(sigma: float) -> float:
+    """``sigma`` as a float, or InputError unless it is finite and >= 0."""
+    sigma = float(sigma)
+    if not math.isfinite(sigma) or sigma < 0:
+        raise InputError(f"smoothing_sigma must be a finite number >= 0 (pixels), got {sigma}")
+    return sigma

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -13,11 +14,12 @@ from mapsam.camera import Size, check_intrinsics, check_pose, is_finite_pose
 from mapsam.errors import InputError
 from mapsam.mapping.blocks import BlockGrid, Field
 from mapsam.mapping.chunks import one_thread
-from mapsam.mapping.config import MapConfig
+from mapsam.mapping.config import MapConfig, check_sigma
 from mapsam.mapping.frame_input import TOUCH_ROWS, ArrayLike, prepare_frame
 from mapsam.mapping.integrate import integrate_frame, touched_slots
 from mapsam.mapping.raycast import RenderCache, RenderResult, camera_rays, raycast
 from mapsam.mapping.semantics import MeasurementModel
+from mapsam.mapping.smoothing import smooth_render
 
 if TYPE_CHECKING:
     from mapsam.mapping.mesh import Mesh
@@ -120,36 +122,47 @@ class SemanticMap:
         size: Size,
         with_probs: bool = False,
         max_depth: float | None = None,
+        smoothing_sigma: float = 0.0,
     ) -> RenderResult:
-        """Ray cast every pixel of a ``size`` = (width, height) camera with intrinsics ``K``."""
+        """Ray cast every pixel of a ``size`` = (width, height) camera with intrinsics ``K``.
+
+        ``smoothing_sigma`` > 0 takes labels from the posterior blurred by that many pixels
+        (see smoothing.py); ``probs`` are then the blurred ones.
+        """
         K = check_intrinsics(K)
         pose = check_pose(pose)
         w, h = int(size[0]), int(size[1])
         if w <= 0 or h <= 0:
             raise InputError(f"render size {w}x{h}: width and height must be positive")
+        smooth = check_sigma(smoothing_sigma) > 0 and self.model is not None
+        want_probs = with_probs or smooth
         rays = self._camera_rays(K, (w, h))
         if self.grid.count == 0:
             zeros = np.zeros((h, w), np.float32)
             probs = (
                 np.zeros((h, w, self.model.num_classes), np.float32)
-                if with_probs and self.model
+                if want_probs and self.model
                 else None
             )
-            return RenderResult(zeros, np.zeros((h, w), np.uint8), zeros.copy(), probs)
-        if self._render_cache is None or self._render_cache.version != self.grid.version:
-            self._render_cache = RenderCache(self.grid, self.config)
-        return raycast(
-            self.grid,
-            self.config,
-            self.model,
-            self._render_cache,
-            K,
-            pose,
-            (w, h),
-            rays,
-            with_probs,
-            max_depth,
-        )
+            result = RenderResult(zeros, np.zeros((h, w), np.uint8), zeros.copy(), probs)
+        else:
+            if self._render_cache is None or self._render_cache.version != self.grid.version:
+                self._render_cache = RenderCache(self.grid, self.config)
+            result = raycast(
+                self.grid,
+                self.config,
+                self.model,
+                self._render_cache,
+                K,
+                pose,
+                (w, h),
+                rays,
+                want_probs,
+                max_depth,
+            )
+        if smooth:
+            result = smooth_render(result, smoothing_sigma)
+        return result if with_probs else replace(result, probs=None)
 
     # -- inspection ---------------------------------------------------------------------
     def voxel_log_probs(self, points: ArrayLike) -> torch.Tensor:

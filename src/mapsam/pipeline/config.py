@@ -8,7 +8,8 @@ from pathlib import Path
 from mapsam.camera import Size
 from mapsam.config import option
 from mapsam.data.scannet import DEFAULT_SIZE
-from mapsam.mapping.config import MapConfig
+from mapsam.evaluation.config import EvalConfig
+from mapsam.mapping.config import MapConfig, RenderConfig
 from mapsam.refinement.backends import SegmenterConfig
 from mapsam.refinement.config import RefineConfig
 
@@ -40,6 +41,8 @@ class RunConfig:
     frames: FramesConfig = field(default_factory=FramesConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     map: MapConfig = field(default_factory=MapConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     sam: SegmenterConfig = field(default_factory=SegmenterConfig)
+    evaluation: EvalConfig = field(default_factory=EvalConfig)
     seed: int = option(0, "seed of every random choice")

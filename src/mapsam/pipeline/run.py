@@ -6,6 +6,7 @@ import hashlib
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +17,7 @@ from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames
 from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
+from mapsam.evaluation import UNKNOWN_RULES
 from mapsam.io import write_json
 from mapsam.pipeline import stages
 from mapsam.pipeline.config import RunConfig
@@ -104,8 +106,8 @@ def run_scene(
         smap_loader()
     else:
         timings["integrate"] = mapped.summary
-    pseudo = StageDir(out.pseudo(voxel), {"map": mapped.key})
-    timings["render"] = stages.render(scene, render_ids, smap_loader, pseudo)
+    pseudo = StageDir(out.pseudo(voxel), {"map": mapped.key, "render": to_dict(cfg.render)})
+    timings["render"] = stages.render(scene, render_ids, smap_loader, pseudo, cfg.render)
 
     rc = cfg.refine
     sam_size = tuple(rc.sam_size) if rc.sam_size else scene.working_size
@@ -145,7 +147,10 @@ def run_scene(
     }
     if eval_ids:
         metrics["evaluation"] = stages.evaluate(
-            scene, eval_ids, {"deeplab": seg.path, "pseudo": pseudo.path, "refined": refined.path}
+            scene,
+            eval_ids,
+            {"deeplab": seg.path, "pseudo": pseudo.path, "refined": refined.path},
+            cfg.evaluation,
         )
     else:
         metrics["evaluation"] = None
@@ -155,20 +160,33 @@ def run_scene(
 
 
 def summarize(per_scene: list[dict[str, Any]]) -> dict[str, Any]:
-    """Mean mIoU of each label source over the evaluated scenes, and refined-minus-pseudo."""
-    evaluated = [m for m in per_scene if m["evaluation"]]
+    """Mean mIoU of each label source over the evaluated scenes and refined-minus-pseudo, under
+    the headline rule at the top level and under every ``unknown`` rule in ``protocols``;
+    mean coverage of each source."""
+    evaluated = [m["evaluation"] for m in per_scene if m["evaluation"]]
     out: dict[str, Any] = {"scenes": len(per_scene), "evaluated_scenes": len(evaluated)}
     if not evaluated:
         return out
-    for source in ("deeplab", "pseudo", "refined"):
-        out[f"{source}_miou"] = statistics.fmean(m["evaluation"][source]["miou"] for m in evaluated)
-    deltas = [
-        m["evaluation"]["refined"]["miou"] - m["evaluation"]["pseudo"]["miou"] for m in evaluated
-    ]
-    out["refined_minus_pseudo"] = {
-        "mean": statistics.fmean(deltas),
-        "std": statistics.stdev(deltas) if len(deltas) > 1 else 0.0,
+    sources = ("deeplab", "pseudo", "refined")
+
+    def means(miou: Callable[[dict[str, Any], str], float]) -> dict[str, Any]:
+        row: dict[str, Any] = {
+            f"{s}_miou": statistics.fmean(miou(e, s) for e in evaluated) for s in sources
+        }
+        deltas = [miou(e, "refined") - miou(e, "pseudo") for e in evaluated]
+        row["refined_minus_pseudo"] = {
+            "mean": statistics.fmean(deltas),
+            "std": statistics.stdev(deltas) if len(deltas) > 1 else 0.0,
+        }
+        return row
+
+    out["unknown"] = evaluated[0]["pseudo"]["unknown"]
+    out.update(means(lambda e, s: e[s]["miou"]))
+    out["protocols"] = {
+        rule: means(lambda e, s, rule=rule: e[s]["protocols"][rule]["miou"])
+        for rule in UNKNOWN_RULES
     }
+    out["coverage"] = {s: statistics.fmean(e[s]["coverage"] for e in evaluated) for s in sources}
     return out
 
 

@@ -22,7 +22,8 @@ from mapsam.data.label_folder import (
     write_labels,
 )
 from mapsam.data.scannet import Scene
-from mapsam.evaluation import ConfusionMatrix
+from mapsam.evaluation import ConfusionMatrix, EvalConfig
+from mapsam.mapping.config import RenderConfig
 from mapsam.pipeline.stage_dir import StageDir
 from mapsam.progress import progress
 from mapsam.segmentation.inference import Segmenter
@@ -99,7 +100,13 @@ def integrate(scene: Scene, ids: list[int], labels_dir: Path, stage: StageDir, m
     return smap, summary
 
 
-def render(scene: Scene, ids: list[int], smap_loader: Callable[[], Any], stage: StageDir) -> dict:
+def render(
+    scene: Scene,
+    ids: list[int],
+    smap_loader: Callable[[], Any],
+    stage: StageDir,
+    render_cfg: RenderConfig,
+) -> dict:
     """Ray cast the map into every frame: pseudo-labels, their confidence and depth."""
     stage.begin()
     todo = _missing(stage.path, ids)
@@ -109,7 +116,12 @@ def render(scene: Scene, ids: list[int], smap_loader: Callable[[], Any], stage: 
     def work(todo: list[int]) -> None:
         smap = smap_loader() if todo else None
         for i in progress(todo, f"{scene.name}: render"):
-            result = smap.render(scene.K_color, scene.read_pose(i), scene.working_size)
+            result = smap.render(
+                scene.K_color,
+                scene.read_pose(i),
+                scene.working_size,
+                smoothing_sigma=render_cfg.smoothing_sigma,
+            )
             write_depth(stage.path, i, result.depth)
             write_labels(stage.path, i, result.label, result.confidence)
 
@@ -167,19 +179,34 @@ def refine(
     return summary
 
 
-def evaluate(scene: Scene, ids: list[int], label_dirs: dict[str, Path]) -> dict[str, Any]:
+def evaluate(
+    scene: Scene, ids: list[int], label_dirs: dict[str, Path], cfg: EvalConfig | None = None
+) -> dict[str, Any]:
     """mIoU (and per-class IoU) of each label folder against GT over ``ids``.
 
-    The scene's figure accumulates one confusion matrix over all frames (the protocol);
-    ``per_frame`` holds each frame's own mIoU, to find the frames a strategy helps or hurts.
+    The scene's figure accumulates one confusion matrix over all frames (the protocol), scored
+    under both ``unknown`` rules (``cfg.unknown`` gives the headline); ``per_frame`` holds each
+    frame's own headline mIoU, to find the frames a strategy helps or hurts. With
+    ``cfg.skip_empty_predictions`` a source's frames that it left entirely unknown are not
+    counted for it (``frames`` and ``skipped_frames`` say how many were).
     """
-    cms = {name: ConfusionMatrix() for name in label_dirs}
+    cfg = cfg or EvalConfig()
+    cms = {name: ConfusionMatrix(unknown=cfg.unknown) for name in label_dirs}
+    skipped = dict.fromkeys(label_dirs, 0)
     per_frame: dict[str, dict[str, float]] = {}
     for i in progress(ids, f"{scene.name}: evaluate"):
         gt = scene.read_gt(i)
         per_frame[str(i)] = {}
         for name, folder in label_dirs.items():
-            frame_cm = ConfusionMatrix().update(read_labels(folder, i), gt)
+            pred = read_labels(folder, i)
+            if cfg.skip_empty_predictions and not pred.any():
+                skipped[name] += 1
+                continue
+            frame_cm = ConfusionMatrix(unknown=cfg.unknown).update(pred, gt)
             cms[name] += frame_cm
             per_frame[str(i)][name] = 100 * frame_cm.miou
-    return {**{name: cm.to_dict() for name, cm in cms.items()}, "per_frame": per_frame}
+    out: dict[str, Any] = {
+        name: {**cm.to_dict(), "frames": len(ids) - skipped[name], "skipped_frames": skipped[name]}
+        for name, cm in cms.items()
+    }
+    return {**out, "per_frame": per_frame}

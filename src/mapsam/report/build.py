@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from mapsam import labels as nyu40
+from mapsam.evaluation import THESIS_RULE
 from mapsam.io import write_bytes, write_text
 from mapsam.report import figures, panels
 from mapsam.report.results import CellResult, Results, load_results
@@ -62,15 +63,19 @@ def write_report(run_root: str | Path) -> tuple[Path, Path]:
     body = [
         f"<h1>mapsam report: {html.escape(res.root.name)}</h1>",
         f"<p>{len(res.scenes)} scenes, {len(res.cells)} configuration(s). mIoU in percent "
-        "against GT on the first 80% of valid frames (DESIGN.md protocol).</p>",
+        "against GT on the first 80% of valid frames. Tables compared with the thesis score "
+        "under its evaluation code's rule (pixels predicted unknown are left out) and also "
+        "give mapsam's (they count as misses) and the coverage.</p>",
     ]
     md = [f"# mapsam report: {res.root.name}", ""]
     for t in tables:
         body.append(t.to_html())
         md.append(t.to_markdown())
     matrix = res.group("matrix")
-    if matrix and any(c.deltas() for c in matrix):
-        chart = figures.delta_bars(res, matrix, "Refined − pseudo per scene (thesis Figure 4.1)")
+    if matrix and any(c.deltas(THESIS_RULE) for c in matrix):
+        chart = figures.delta_bars(
+            res, matrix, "Refined − pseudo per scene (thesis Figure 4.1, unknown ignored)"
+        )
         body += ["<h2>Per-scene gain of refinement</h2>", _img(chart, "delta bar chart")]
         write_bytes(res.root / "delta_per_scene.png", chart)
         md.append("![refined minus pseudo per scene](delta_per_scene.png)\n")

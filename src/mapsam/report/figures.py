@@ -6,6 +6,7 @@ import io
 
 import numpy as np
 
+from mapsam.evaluation import THESIS_RULE, UnknownRule
 from mapsam.report.results import CellResult, Results
 
 
@@ -15,8 +16,10 @@ def figure_png(fig) -> bytes:
     return buf.getvalue()
 
 
-def delta_bars(res: Results, cells: list[CellResult], title: str) -> bytes:
-    """Grouped bars: refined - pseudo mIoU per scene, one bar per configuration."""
+def delta_bars(
+    res: Results, cells: list[CellResult], title: str, unknown: UnknownRule = THESIS_RULE
+) -> bytes:
+    """Grouped bars: refined - pseudo mIoU per scene (under ``unknown``), one per configuration."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -29,7 +32,7 @@ def delta_bars(res: Results, cells: list[CellResult], title: str) -> bytes:
     for k, c in enumerate(cells):
         vals = []
         for s in scenes:
-            r, p = c.miou(s, "refined"), c.miou(s, "pseudo")
+            r, p = c.miou(s, "refined", unknown), c.miou(s, "pseudo", unknown)
             vals.append(r - p if r is not None and p is not None else np.nan)
         ax.bar(x + (k - (len(cells) - 1) / 2) * width, vals, width, label=c.name)
     ax.axhline(0, color="black", linewidth=0.8)

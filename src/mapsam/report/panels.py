@@ -17,13 +17,17 @@ from mapsam.io import read_single_channel
 from mapsam.report.results import CellResult, Results
 
 PANEL_HEIGHT = 180
+BOTH = {"pseudo", "refined"}
 
 
 def frame_gains(cell: CellResult, scene: str) -> list[tuple[float, int]]:
-    """(refined - pseudo mIoU, frame id) of each evaluated frame, best first."""
+    """(refined - pseudo mIoU, frame id) of each frame where both were scored, best first."""
     ev = cell.per_scene.get(scene, {}).get("evaluation") or {}
     per = ev.get("per_frame", {})
-    return sorted(((v["refined"] - v["pseudo"], int(i)) for i, v in per.items()), reverse=True)
+    return sorted(
+        ((v["refined"] - v["pseudo"], int(i)) for i, v in per.items() if len(v.keys() & BOTH) == 2),
+        reverse=True,
+    )
 
 
 def pick_frames(res: Results, cell: CellResult, count: int = 3) -> dict[str, list]:
@@ -68,7 +72,7 @@ def panel(res: Results, scene: str, frame_id: int, cells: list[CellResult]) -> n
     ]
     for c in cells:
         m = c.per_scene[scene]
-        score = m["evaluation"]["per_frame"][str(frame_id)]["refined"]
+        score = m["evaluation"]["per_frame"][str(frame_id)].get("refined", float("nan"))
         refined = _labels(res.root, m["dirs"]["refined"], frame_id)
         tiles.append(_tile(nyu40.colorize(refined), f"{c.strategy} {score:.1f}"))
     return np.concatenate(tiles, axis=1)

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from mapsam.errors import InputError
+from mapsam.evaluation import UnknownRule
 from mapsam.io import read_json
 from mapsam.pipeline.experiment import EXPERIMENT_FILE
 from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE
@@ -23,21 +24,37 @@ class CellResult:
     strategy: str
     per_scene: dict[str, dict[str, Any]]
 
-    def miou(self, scene: str, source: str) -> float | None:
-        ev = self.per_scene.get(scene, {}).get("evaluation")
-        return ev[source]["miou"] if ev else None
+    def miou(self, scene: str, source: str, unknown: UnknownRule | None = None) -> float | None:
+        """mIoU of a label source on a scene under an ``unknown`` rule (None: the headline).
 
-    def deltas(self) -> list[float]:
+        Records written before both rules were kept hold only the ``miss`` rule's figure.
+        """
+        ev = self.per_scene.get(scene, {}).get("evaluation")
+        if not ev:
+            return None
+        entry = ev[source]
+        if unknown is None:
+            return entry["miou"]
+        if "protocols" in entry:
+            return entry["protocols"][unknown]["miou"]
+        return entry["miou"] if unknown == "miss" else None
+
+    def coverage(self, scene: str, source: str) -> float | None:
+        """Percent of the GT-labelled pixels the source labelled (None in older records)."""
+        ev = self.per_scene.get(scene, {}).get("evaluation")
+        return ev[source].get("coverage") if ev else None
+
+    def deltas(self, unknown: UnknownRule | None = None) -> list[float]:
         """refined - pseudo mIoU of every evaluated scene."""
         out = []
         for s in self.per_scene:
-            r, p = self.miou(s, "refined"), self.miou(s, "pseudo")
+            r, p = self.miou(s, "refined", unknown), self.miou(s, "pseudo", unknown)
             if r is not None and p is not None:
                 out.append(r - p)
         return out
 
-    def delta_stats(self) -> tuple[float, float] | None:
-        d = self.deltas()
+    def delta_stats(self, unknown: UnknownRule | None = None) -> tuple[float, float] | None:
+        d = self.deltas(unknown)
         if not d:
             return None
         return statistics.fmean(d), statistics.stdev(d) if len(d) > 1 else 0.0

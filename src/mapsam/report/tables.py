@@ -5,6 +5,7 @@ from __future__ import annotations
 import html
 from dataclasses import dataclass, field
 
+from mapsam.evaluation import THESIS_RULE, UnknownRule
 from mapsam.report.results import CellResult, Results
 
 
@@ -60,25 +61,50 @@ def _mean(values: list[float | None]) -> float | None:
     return sum(vals) / len(vals) if vals else None
 
 
+RULE_NOTE = {
+    "ignore": "thesis protocol: unknown predictions ignored",
+    "miss": "unknown predictions counted as misses",
+}
+"""How a table title names the ``unknown`` rule it was scored under."""
+COVERAGE_NOTE = (
+    "ignore: the thesis' evaluation code leaves pixels predicted unknown out; miss: mapsam's "
+    "rule counts them wrong; coverage: percent of GT-labelled pixels that got a label."
+)
+
+
 def pseudo_table(res: Results) -> Table:
-    """Table 4.1: per scene, DeepLab and the pseudo-labels of each voxel size."""
+    """Table 4.1: per scene, DeepLab and the pseudo-labels of each voxel size, under both
+    rules, with the pseudo-labels' coverage."""
     by_voxel: dict[float, CellResult] = {}
     for c in res.cells:
         by_voxel.setdefault(c.voxel, c)
     voxels = sorted(by_voxel)
-    header = ["Scene", "DeepLab", *[f"Pseudo {v * 100:g} cm" for v in voxels]]
-    rows, cols = [], [[] for _ in range(1 + len(voxels))]
+    names = ["DeepLab", *[f"Pseudo {v * 100:g} cm" for v in voxels]]
+    header = ["Scene", *names, *[f"{n} (miss)" for n in names]]
+    header += [f"Coverage {n[0].lower()}{n[1:]}" for n in names[1:]]
+    first = by_voxel[voxels[0]] if voxels else None
+    rows, cols = [], [[] for _ in range(len(header) - 1)]
     for s in res.scenes:
-        vals = [by_voxel[voxels[0]].miou(s, "deeplab")]
-        vals += [by_voxel[v].miou(s, "pseudo") for v in voxels]
+        vals = []
+        for rule in (THESIS_RULE, "miss"):
+            vals += [first.miou(s, "deeplab", rule) if first else None]
+            vals += [by_voxel[v].miou(s, "pseudo", rule) for v in voxels]
+        vals += [by_voxel[v].coverage(s, "pseudo") for v in voxels]
         for col, v in zip(cols, vals, strict=True):
             col.append(v)
         rows.append([s, *[fmt(v) for v in vals]])
     rows.append(["Avg", *[fmt(_mean(c)) for c in cols]])
-    return Table("DeepLab and pseudo-label mIoU per scene (thesis Table 4.1)", header, rows)
+    return Table(
+        f"DeepLab and pseudo-label mIoU per scene (thesis Table 4.1; {RULE_NOTE[THESIS_RULE]})",
+        header,
+        rows,
+        note=COVERAGE_NOTE,
+    )
 
 
-def cells_table(res: Results, cells: list[CellResult], title: str, reference: str) -> Table:
+def cells_table(
+    res: Results, cells: list[CellResult], title: str, reference: str, unknown: UnknownRule
+) -> Table:
     """Refined mIoU of each cell per scene, beside the pseudo-labels it started from."""
     header = ["Scene", reference, *[c.name for c in cells]]
     rows = []
@@ -87,41 +113,52 @@ def cells_table(res: Results, cells: list[CellResult], title: str, reference: st
         rows.append(
             [
                 s,
-                fmt(base.miou(s, "pseudo") if base else None),
-                *[fmt(c.miou(s, "refined")) for c in cells],
+                fmt(base.miou(s, "pseudo", unknown) if base else None),
+                *[fmt(c.miou(s, "refined", unknown)) for c in cells],
             ]
         )
     rows.append(
         [
             "Avg",
-            fmt(_mean([base.miou(s, "pseudo") for s in res.scenes]) if base else None),
-            *[fmt(_mean([c.miou(s, "refined") for s in res.scenes])) for c in cells],
+            fmt(_mean([base.miou(s, "pseudo", unknown) for s in res.scenes]) if base else None),
+            *[fmt(_mean([c.miou(s, "refined", unknown) for s in res.scenes])) for c in cells],
         ]
     )
-    return Table(title, header, rows)
+    return Table(f"{title} ({RULE_NOTE[unknown]})", header, rows)
 
 
-def delta_table(res: Results, cells: list[CellResult]) -> Table:
-    """Table 4.4: mean and std over scenes of refined - pseudo, per configuration."""
+def delta_table(res: Results, cells: list[CellResult], title: str) -> Table:
+    """Table 4.4: mean and std over scenes of refined - pseudo, per configuration, under the
+    thesis' rule and under ``miss``, with the mean coverage before and after refinement."""
     rows = []
     for c in cells:
-        stats = c.delta_stats()
-        rows.append(
-            [
-                c.name,
-                fmt(_mean([c.miou(s, "pseudo") for s in res.scenes])),
-                fmt(_mean([c.miou(s, "refined") for s in res.scenes])),
-                fmt(stats[0], True) if stats else "–",
-                f"{stats[1]:.2f}" if stats else "–",
-            ]
-        )
+        row = [
+            c.name,
+            fmt(_mean([c.miou(s, "pseudo", THESIS_RULE) for s in res.scenes])),
+            fmt(_mean([c.miou(s, "refined", THESIS_RULE) for s in res.scenes])),
+        ]
+        for rule in (THESIS_RULE, "miss"):
+            stats = c.delta_stats(rule)
+            row += [fmt(stats[0], True), f"{stats[1]:.2f}"] if stats else ["–", "–"]
+        row += [fmt(_mean([c.coverage(s, k) for s in res.scenes])) for k in ("pseudo", "refined")]
+        rows.append(row)
     return Table(
-        "Refined minus pseudo mIoU over scenes, per configuration (thesis Table 4.4)",
-        ["Configuration", "Pseudo", "Refined", "Mean delta", "Std"],
+        f"{title} ({RULE_NOTE[THESIS_RULE]})",
+        [
+            "Configuration",
+            "Pseudo",
+            "Refined",
+            "Mean delta",
+            "Std",
+            "Mean delta (miss)",
+            "Std (miss)",
+            "Coverage pseudo",
+            "Coverage refined",
+        ],
         rows,
         note="Thesis (ScanNet 0-9): 3 cm calc +0.71 (0.90), grid +0.69 (1.62); "
-        "5 cm calc +1.77 (1.26), grid +1.85 (2.09).",
-        signed={3},
+        "5 cm calc +1.77 (1.26), grid +1.85 (2.09). " + COVERAGE_NOTE,
+        signed={3, 5},
     )
 
 
@@ -163,23 +200,30 @@ def all_tables(res: Results) -> list[Table]:
     matrix, ablations = res.group("matrix"), res.group("ablation")
     tables = [pseudo_table(res)]
     if matrix:
-        tables.append(
-            cells_table(
-                res, matrix, "Refined mIoU per scene and configuration", "Pseudo (first cell)"
+        for rule in (THESIS_RULE, "miss"):
+            tables.append(
+                cells_table(
+                    res,
+                    matrix,
+                    "Refined mIoU per scene and configuration",
+                    "Pseudo (first cell)",
+                    rule,
+                )
             )
-        )
-        tables.append(delta_table(res, matrix))
+        title = "Refined minus pseudo mIoU over scenes, per configuration (thesis Table 4.4)"
+        tables.append(delta_table(res, matrix, title))
     if ablations:
-        v = ablations[0].voxel
-        tables.append(
-            cells_table(
-                res,
-                ablations,
-                "Ablations of the calculated strategy (thesis Table 4.2)",
-                f"Pseudo {v * 100:g} cm",
+        reference = f"Pseudo {ablations[0].voxel * 100:g} cm"
+        for rule in (THESIS_RULE, "miss"):
+            tables.append(
+                cells_table(
+                    res,
+                    ablations,
+                    "Ablations of the calculated strategy (thesis Table 4.2)",
+                    reference,
+                    rule,
+                )
             )
-        )
-        tables.append(delta_table(res, ablations))
-        tables[-1].title = "Ablations: refined minus pseudo over scenes"
+        tables.append(delta_table(res, ablations, "Ablations: refined minus pseudo over scenes"))
     tables.append(timing_table(res))
     return tables
