@@ -250,3 +250,63 @@ def test_an_empty_map_renders_nothing_and_round_trips(tmp_path):
     assert len(smap.to_mesh().faces) == 0
     smap.save(tmp_path / "empty.npz")
     assert SemanticMap.load(tmp_path / "empty.npz").grid.count == 0
+
+
+# -- smoothing of the rendered posterior --------------------------------------------------------
+def two_class_render(h=20, w=30):
+    """Wall (left) and chair (right) posteriors with a lone chair pixel, a hole, and a border."""
+    from mapsam.mapping import RenderResult
+
+    label = np.full((h, w), 1, np.uint8)
+    label[:, w // 2 :] = 5
+    label[6, 6] = 5  # one pixel off
+    label[12:16, 3:7] = 0  # nothing hit
+    probs = np.zeros((h, w, 40), np.float32)
+    for c in (1, 5):
+        probs[label == c, c - 1] = 0.9
+        probs[label == c, (6 - c) - 1] = 0.1  # the other class
+    conf = probs.max(-1)
+    return RenderResult(np.where(label > 0, 2.0, 0).astype(np.float32), label, conf, probs)
+
+
+def test_smoothing_blurs_the_whole_posterior_then_takes_the_argmax():
+    from scipy import ndimage
+
+    from mapsam.mapping import RenderResult
+    from mapsam.mapping.smoothing import smooth_render
+
+    r = two_class_render()
+    assert smooth_render(r, 0) is r
+    s = smooth_render(r, 1.0)
+    expected = ndimage.gaussian_filter(r.probs, (1, 1, 0), mode="mirror", truncate=4)
+    np.testing.assert_allclose(s.probs, expected, atol=1e-6)
+    hit = r.label > 0
+    np.testing.assert_array_equal(s.label[hit], expected[hit].argmax(-1) + 1)
+    clean = r.label.copy()
+    clean[6, 6] = 1  # the lone pixel takes its surroundings' class; the border stays put
+    np.testing.assert_array_equal(s.label, clean)  # and the hole stays unknown
+    total = expected[hit].sum(-1)
+    np.testing.assert_allclose(s.confidence[hit], expected[hit].max(-1) / total, rtol=1e-5)
+    with pytest.raises(InputError, match="posterior"):
+        smooth_render(RenderResult(r.depth, r.label, r.confidence), 1.0)
+    with pytest.raises(InputError, match="smoothing_sigma"):
+        smooth_render(r, -1)
+
+
+def test_render_smoothing_is_exact_on_the_map_posterior(room_map):
+    from scipy import ndimage
+
+    from mapsam.mapping import RenderConfig
+
+    room, smap = room_map
+    pose = orbit_poses(room, 7)[1]
+    plain = smap.render(K, pose, SIZE, with_probs=True)
+    smooth = smap.render(K, pose, SIZE, smoothing_sigma=1.0)
+    assert smooth.probs is None
+    blurred = ndimage.gaussian_filter(plain.probs, (1, 1, 0), mode="mirror", truncate=4)
+    hit = plain.label > 0
+    np.testing.assert_array_equal(smooth.label[hit], blurred[hit].argmax(-1) + 1)
+    np.testing.assert_array_equal(smooth.label > 0, hit)
+    assert 0 < (smooth.label != plain.label).sum() < 0.05 * hit.sum()
+    with pytest.raises(InputError, match="smoothing_sigma"):
+        RenderConfig(smoothing_sigma=float("nan"))

@@ -57,6 +57,14 @@ def test_map_then_render_gives_pseudo_labels_close_to_gt(scene_dir, tmp_path, mo
         assert (conf[label > 0] > 0).all()
     assert agree / total > 0.95
     assert json.loads((pseudo / "render.json").read_text())["frames"] == 15
+    smoothed = tmp_path / "smoothed"
+    assert main(["render", str(out), str(scene_dir), "--out", str(smoothed), "--every", "5",
+                 "--smoothing-sigma", "1", *size]) == 0  # fmt: skip
+    assert json.loads((smoothed / "render.json").read_text())["smoothing_sigma"] == 1
+    differ = [(read_single_channel(smoothed / f"{i}.png", (np.uint8,), "label")
+               != read_single_channel(pseudo / f"{i}.png", (np.uint8,), "label")).mean()
+              for i in (0, 5, 10)]  # fmt: skip
+    assert 0 < max(differ) < 0.05
 
 
 def test_map_takes_a_label_folder_with_confidence(scene_dir, tmp_path, monkeypatch):
