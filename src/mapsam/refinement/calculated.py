@@ -29,7 +29,7 @@ def calculated_prompts(pseudo: np.ndarray, cfg: RefineConfig) -> list[PlannedPro
     min_area = cfg.min_area_fraction * pseudo.size if opts.drop_small else 0
     selected = []
     for comp in find_components(pseudo, cfg.dilation):
-        if comp.label in opts.exclude_classes or comp.area < min_area:
+        if comp.label in opts.exclude_classes or comp.measured_area(cfg.area_of) < min_area:
             continue
         if opts.drop_multi_label and covers_multiple_labels(
             comp, pseudo, cfg.dilation, cfg.multi_label_tolerance
@@ -44,7 +44,7 @@ def calculated_prompts(pseudo: np.ndarray, cfg: RefineConfig) -> list[PlannedPro
     for comp in selected:
         centre = inner_box_centre(comp) if opts.centroid == "ib" else snapped_centroid(comp)
         point = None if opts.prompt == "obb" else (float(centre[0]), float(centre[1]))
-        box = None if opts.prompt == "op" else tuple(float(v) for v in comp.bbox)
+        box = None if opts.prompt == "op" else tuple(map(float, comp.measured_bbox(cfg.box_of)))
         plans.append(
             PlannedPrompt(
                 Prompt(point=point, box=box),

@@ -1,9 +1,11 @@
 """Pseudo-label components: the regions calculated prompting aims a prompt at.
 
 A component is one class's pixels grouped by a dilated mask (thesis 4.3.4 "Normal": per class,
-dilate by 7x7, take connected components), so fragments a few pixels apart count as one object
-while its prompt geometry (area, box, centroid) comes from the class's own pixels. Everything
-works on the component's bounding window, so a frame with many small fragments stays cheap.
+dilate by 7x7, take connected components), so fragments a few pixels apart count as one object.
+Its area and box can be measured on the class's own pixels (the thesis' text: "each connected
+area of pixels sharing the same label") or on the dilated blob (the thesis' code); the centroid
+always comes from the pixels. Everything works on the component's bounding window, so a frame
+with many small fragments stays cheap.
 """
 
 from __future__ import annotations
@@ -50,6 +52,24 @@ class Component:
         """Inclusive (x0, y0, x1, y1) of the class pixels."""
         xs, ys = self.coordinates()
         return int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())
+
+    @functools.cached_property
+    def blob_area(self) -> int:
+        return int(self.blob.sum())
+
+    @property
+    def blob_bbox(self) -> tuple[int, int, int, int]:
+        """Inclusive (x0, y0, x1, y1) of the dilated blob (its window)."""
+        rows, cols = self.window
+        return cols.start, rows.start, cols.stop - 1, rows.stop - 1
+
+    def measured_area(self, of: str) -> int:
+        """The area Ns compares: of the class ``pixels`` or of the dilated ``blob``."""
+        return self.blob_area if of == "blob" else self.area
+
+    def measured_bbox(self, of: str) -> tuple[int, int, int, int]:
+        """The prompt box: around the class ``pixels`` or around the dilated ``blob``."""
+        return self.blob_bbox if of == "blob" else self.bbox
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
         mask = np.zeros(shape, bool)

@@ -25,6 +25,9 @@ DEFAULT_PRESET = "erd+nWm+Ns"
 Fill = Literal["erd", "max"]
 Centroid = Literal["normal", "ib"]
 PromptType = Literal["normal", "obb", "op"]
+Geometry = Literal["pixels", "blob"]
+"""What a component's Ns area or prompt box is measured on: its class pixels (the thesis'
+text) or the dilated blob that groups them (the thesis' code)."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,12 @@ class RefineConfig:
     prompt: PromptType | None = option(None, "override the prompt type: normal, obb or op")
     dilation: int = option(7, "side of the square kernel that groups a class into components")
     min_area_fraction: float = option(0.001, "Ns: smallest component prompted, share of image")
+    area_of: Geometry = option(
+        "pixels", "Ns: measure a component's area on its class pixels or its dilated blob"
+    )
+    box_of: Geometry = option(
+        "pixels", "prompt box around a component's class pixels or around its dilated blob"
+    )
     multi_label_tolerance: float = option(0.01, "Nm: share of other labels a region may hold")
     grid_spacing: int | None = option(None, "grid: pixels between points (default width // 10)")
     sam_size: Size | None = option(None, "SAM input WIDTHxHEIGHT (default: the pseudo-label's)")
@@ -131,6 +140,14 @@ class RefineConfig:
     confidence_threshold: float | None = option(
         None, "with a map confidence: SAM may change only pixels below this confidence"
     )
+    guard_share: float | None = option(
+        None,
+        "guard: a mask may repaint at most this share of another label's pseudo-label "
+        "component unless it covers guard_whole of it (None: off)",
+    )
+    guard_whole: float = option(
+        0.9, "guard: a mask covering this share of a component may repaint all of it"
+    )
 
     def __post_init__(self) -> None:
         parse_preset(self.preset)
@@ -144,6 +161,11 @@ class RefineConfig:
             raise InputError(f"grid_spacing must be >= 1, got {self.grid_spacing}")
         if self.max_prompts is not None and self.max_prompts < 1:
             raise InputError(f"max_prompts must be >= 1, got {self.max_prompts}")
+        if self.guard_share is not None and not 0 <= self.guard_share < self.guard_whole <= 1:
+            raise InputError(
+                f"need 0 <= guard_share < guard_whole <= 1, got {self.guard_share}, "
+                f"{self.guard_whole}"
+            )
 
     def options(self) -> StrategyOptions:
         """The preset with every non-None override applied."""

@@ -33,6 +33,8 @@ class MaskDecision:
     """Share of the known pseudo-label pixels under the mask that carry ``label``."""
     rejected: str | None = None
     """Why it is not painted (empty, no known label under it, or a rejection test)."""
+    held_back: int = 0
+    """Pixels of the mask the guard kept it from painting (see guard.py)."""
 
     @property
     def painted(self) -> bool:

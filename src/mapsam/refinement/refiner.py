@@ -28,6 +28,7 @@ from mapsam.refinement.embedding_cache import EmbeddingCache
 from mapsam.refinement.fill import fill_uncovered
 from mapsam.refinement.fusion import MaskDecision, decide, paint, paint_order
 from mapsam.refinement.grid import grid_prompts
+from mapsam.refinement.guard import guard_masks
 from mapsam.refinement.prompts import PlannedPrompt
 from mapsam.refinement.rejection import check_confidence, gate_by_confidence
 from mapsam.refinement.segmenter import FramePredictor, PromptableSegmenter, check_rgb
@@ -112,6 +113,7 @@ class RefineResult:
                     "label": nyu40.NAMES[d.label],
                     "label_share": round(d.share, 4),
                     "rejected": d.rejected,
+                    "held_back": d.held_back,
                     "pixels_won": int(won[i + 1]),
                 }
             )
@@ -163,7 +165,8 @@ def refine(
     batch = predictor.predict([p.prompt for p in plans])
     t2 = time.perf_counter()
     decisions = decide(batch, plans, pseudo_sam, cfg)
-    painted, winner = paint(batch.masks, decisions, paint_order(decisions, plans), pseudo_sam.shape)
+    masks = guard_masks(batch.masks, decisions, pseudo_sam, cfg)
+    painted, winner = paint(masks, decisions, paint_order(decisions, plans), pseudo_sam.shape)
     labels = fill_uncovered(painted, winner >= 0, pseudo_sam, cfg.options().fill)
     labels = resize_labels(labels, _size_of(pseudo))
     if cfg.confidence_threshold is not None:
