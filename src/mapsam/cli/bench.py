@@ -15,6 +15,7 @@ BENCHES: dict[str, str] = {
     "generate": "mapsam.data.synthetic.bench",
     "segment": "mapsam.segmentation.bench",
     "refine": "mapsam.refinement.bench",
+    "refine-guard": "mapsam.refinement.guard_bench",
     "mapping": "mapsam.mapping.bench",
 }
 """Stage name -> module holding its benchmark."""

@@ -142,11 +142,14 @@ class RefineConfig:
     )
     guard_share: float | None = option(
         None,
-        "guard: a mask may repaint at most this share of another label's pseudo-label "
-        "component unless it covers guard_whole of it (None: off)",
+        "guard: a mask may repaint at most this share of another class's pseudo-label "
+        "component, unless it swallows it (see guard_whole, guard_minor; None: off)",
     )
     guard_whole: float = option(
-        0.9, "guard: a mask covering this share of a component may repaint all of it"
+        0.9, "guard: a mask swallows a component it covers this share of, if guard_minor holds"
+    )
+    guard_minor: float = option(
+        0.1, "guard: ... and the component makes up at most this share of the mask's pixels"
     )
 
     def __post_init__(self) -> None:
@@ -166,6 +169,8 @@ class RefineConfig:
                 f"need 0 <= guard_share < guard_whole <= 1, got {self.guard_share}, "
                 f"{self.guard_whole}"
             )
+        if not 0 <= self.guard_minor <= 1:
+            raise InputError(f"guard_minor must lie in [0, 1], got {self.guard_minor}")
 
     def options(self) -> StrategyOptions:
         """The preset with every non-None override applied."""

@@ -1,0 +1,153 @@
+"""Refinement of near-correct labels: degraded vs refined mIoU per scene, guard off and on.
+
+Refinement should never make good labels worse. This benchmark feeds the refiner labels that
+are nearly right, made from the GT of generated frames in two ways: ``down16`` (downsampled
+16x and upsampled back, nearest: blocky borders) and ``dilate10`` (every object grown by 10 px
+over the wall, floor and ceiling, so the background is a real class, not a hole SAM could fill
+for free). For each scene, a few evaluation frames spread over the scene are refined with the
+guard off and at each ``--guard-shares`` value; every figure is given under both ``unknown``
+rules, and the summary says, per setting, the mean refined-minus-degraded and how many scenes
+got worse.
+
+    mapsam generate data/near --domain target-A --scenes 2 --frames 30 --seed 7
+    mapsam bench refine-guard data/near/target-A_* --frames 3 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from mapsam import labels as nyu40
+from mapsam.camera import format_size, parse_size
+from mapsam.data.scannet import Scene
+from mapsam.data.selection import select_frames
+from mapsam.evaluation import THESIS_RULE, ConfusionMatrix
+from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
+from mapsam.refinement.refiner import prepare_frame, refine
+from mapsam.refinement.shapes import blocky
+
+BACKGROUND = tuple(nyu40.ID[n] for n in ("wall", "floor", "ceiling"))
+"""Classes the grown objects spread over in ``dilate10``."""
+DOWNSAMPLE = 16
+GROW_PX = 10
+
+
+def dilate_objects(gt: np.ndarray, radius: float = GROW_PX) -> np.ndarray:
+    """``gt`` with every background pixel within ``radius`` px of an object taking the nearest
+    object pixel's class (objects: known classes other than BACKGROUND)."""
+    objects = (gt > 0) & ~np.isin(gt, BACKGROUND)
+    if not objects.any():
+        return gt.copy()
+    dist, (rows, cols) = ndimage.distance_transform_edt(~objects, return_indices=True)
+    grow = np.isin(gt, BACKGROUND) & (dist <= radius)
+    return np.where(grow, gt[rows, cols], gt).astype(np.uint8)
+
+
+DEGRADATIONS = {
+    f"down{DOWNSAMPLE}": lambda gt: blocky(gt, DOWNSAMPLE),
+    f"dilate{GROW_PX}": dilate_objects,
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("scenes", nargs="+", help="scene folders with GT (e.g. mapsam generate)")
+    parser.add_argument("--frames", type=int, default=3, help="frames per scene (default: 3)")
+    parser.add_argument("--size", type=parse_size, default=(320, 240), help="working size")
+    parser.add_argument(
+        "--guard-shares",
+        type=float,
+        nargs="*",
+        default=[0.25, 0.5],
+        help="guard_share values compared with the guard off (default: 0.25 0.5)",
+    )
+    parser.add_argument("--strategy", default="calc", choices=["calc", "grid"])
+    parser.add_argument(
+        "--preset", default=DEFAULT_PRESET, help="calc preset (default: %(default)s)"
+    )
+    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
+    parser.add_argument("--model-dir", default=None, help="model cache root (see mapsam refine)")
+
+
+def spread(ids: list[int], count: int) -> list[int]:
+    """``count`` ids evenly spread over ``ids`` (all of them when there are fewer)."""
+    if len(ids) <= count:
+        return list(ids)
+    return [ids[round(k * (len(ids) - 1) / max(count - 1, 1))] for k in range(count)]
+
+
+def _scores(cm: ConfusionMatrix) -> dict[str, float]:
+    return {
+        "ignore": round(cm.under("ignore").miou * 100, 2),
+        "miss": round(cm.under("miss").miou * 100, 2),
+        "coverage": round(cm.coverage * 100, 2),
+    }
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from mapsam.refinement.minisam import MinisamSegmenter
+
+    segmenter = MinisamSegmenter(args.model_dir, threads=args.threads)
+    settings: dict[str, float | None] = {"off": None}
+    settings.update({f"guard_share={g:g}": g for g in args.guard_shares})
+    start = time.perf_counter()
+    scenes: dict[str, Any] = {}
+    for folder in args.scenes:
+        scene = Scene(Path(folder), size=args.size)
+        ids = spread(select_frames(scene).evaluation, args.frames)
+        cms = {
+            d: {"degraded": ConfusionMatrix()} | {s: ConfusionMatrix() for s in settings}
+            for d in DEGRADATIONS
+        }
+        for i in ids:
+            gt = scene.read_gt(i)
+            predictor = prepare_frame(segmenter, scene.read_rgb(i))
+            for name, degrade in DEGRADATIONS.items():
+                degraded = degrade(gt)
+                cms[name]["degraded"].update(degraded, gt)
+                for setting, share in settings.items():
+                    cfg = RefineConfig(
+                        strategy=args.strategy, preset=args.preset, guard_share=share
+                    )
+                    cms[name][setting].update(refine(predictor, degraded, cfg).labels, gt)
+        scenes[scene.name] = {
+            "frames": ids,
+            **{d: {k: _scores(cm) for k, cm in per.items()} for d, per in cms.items()},
+        }
+    return {
+        "backend": segmenter.model_id,
+        "strategy": args.strategy,
+        "preset": args.preset,
+        "size": format_size(tuple(args.size)),
+        "frames_per_scene": args.frames,
+        "scenes": scenes,
+        "summary": summarize(scenes, list(settings)),
+        "wall_seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def summarize(scenes: dict[str, Any], settings: list[str]) -> dict[str, Any]:
+    """Per degradation and setting, under each rule: mean refined - degraded over scenes and
+    the scenes where refinement lowered the mIoU."""
+    out: dict[str, Any] = {}
+    for d in DEGRADATIONS:
+        out[d] = {}
+        for setting in settings:
+            row = {}
+            for rule in (THESIS_RULE, "miss"):
+                deltas = {
+                    name: per[d][setting][rule] - per[d]["degraded"][rule]
+                    for name, per in scenes.items()
+                }
+                row[rule] = {
+                    "mean_delta": round(statistics.fmean(deltas.values()), 2),
+                    "worse_scenes": sorted(n for n, v in deltas.items() if v < 0),
+                }
+            out[d][setting] = row
+    return out
