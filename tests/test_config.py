@@ -19,6 +19,7 @@ class Outer:
     fp16: bool = option(False, "half precision")
     out: Path | None = option(None, "output folder")
     classes: list[int] = option([1, 2], "class ids")
+    share: float | None = option(0.25, "an optional threshold")
     inner: Inner = field(default_factory=Inner)
 
 
@@ -42,3 +43,11 @@ def test_help_shows_defaults():
     add_arguments(p, Outer)
     text = p.format_help()
     assert "voxel size in metres (default: 0.05)" in text and "(default: 320x240)" in text
+
+
+def test_none_turns_an_optional_setting_off():
+    p = argparse.ArgumentParser()
+    add_arguments(p, Outer)
+    assert from_args(Outer, p.parse_args(["--share", "none"])).share is None
+    assert from_args(Outer, p.parse_args(["--share", "0.5"])).share == 0.5
+    assert from_args(Outer, p.parse_args([])).share == 0.25

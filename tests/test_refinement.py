@@ -261,10 +261,10 @@ def test_nwm_assigns_the_prompt_class_and_paints_it_first():
     table = {WALL: everything, FLOOR: floor_mask, CHAIR: chair_mask}
     # Normal fill: the wall's whole-image mask takes the majority (floor) and, being the largest,
     # is painted first; the floor and chair masks then overwrite: the wall area becomes floor.
-    normal, _ = run(lab, scripted(table), preset="erd")
+    normal, _ = run(lab, scripted(table), preset="erd", guard_share=None)
     assert (normal.labels[:12] == FLOOR).all()
     # nWm: the wall mask paints wall (its prompt's class), first; floor and chair overwrite.
-    direct, _ = run(lab, scripted(table), preset="erd+nWm")
+    direct, _ = run(lab, scripted(table), preset="erd+nWm", guard_share=None)
     np.testing.assert_array_equal(direct.labels, lab)
     # direct masks go first even when smaller than a normal mask that covers them
     small_wall = np.zeros(lab.shape, bool)
@@ -272,7 +272,7 @@ def test_nwm_assigns_the_prompt_class_and_paints_it_first():
     big_floor = np.ones(lab.shape, bool)
     big_floor[:2] = False
     table2 = {WALL: small_wall, FLOOR: big_floor, CHAIR: chair_mask}
-    res, _ = run(lab, scripted(table2), preset="erd+nWm")
+    res, _ = run(lab, scripted(table2), preset="erd+nWm", guard_share=None)
     assert (res.labels[:2] == WALL).all() and (res.labels[2:5] == FLOOR).all()
 
 
@@ -281,9 +281,9 @@ def test_nwfm_direct_assigns_floor_too():
     lab2[12:18] = WALL  # wall is the majority of the image
     everything = np.ones(lab2.shape, bool)  # the floor prompt's mask spans the whole image
     table = {WALL: lab2 == WALL, FLOOR: everything, CHAIR: lab2 == CHAIR}
-    by_majority, _ = run(lab2, scripted(table), preset="erd+nWm")
+    by_majority, _ = run(lab2, scripted(table), preset="erd+nWm", guard_share=None)
     assert not (by_majority.labels == FLOOR).any()  # the floor mask was labelled wall
-    direct, _ = run(lab2, scripted(table), preset="erd+nWFm")
+    direct, _ = run(lab2, scripted(table), preset="erd+nWFm", guard_share=None)
     np.testing.assert_array_equal(direct.labels, lab2)
 
 
@@ -334,12 +334,12 @@ def test_grid_points_and_majority_vote():
     truth = room(30, 40)
     pseudo = truth.copy()
     pseudo[18:26, 5:9] = FLOOR  # part of the chair is floor in the pseudo-label
-    res, seg = run(pseudo, class_oracle(truth), strategy="grid", grid_spacing=4)
+    res, seg = run(pseudo, class_oracle(truth), strategy="grid", grid_spacing=4, guard_share=None)
     assert {p.kind for p in seg.prompts} == {"point"} and len(seg.prompts) == 10 * 7
     # every chair-point mask is the whole chair, majority chair (48 of 80 px): chair restored
     np.testing.assert_array_equal(res.labels, truth)
     pseudo[18:26, 5:11] = FLOOR  # now floor holds the majority under the chair mask
-    res, _ = run(pseudo, class_oracle(truth), strategy="grid", grid_spacing=4)
+    res, _ = run(pseudo, class_oracle(truth), strategy="grid", grid_spacing=4, guard_share=None)
     assert (res.labels[18:26, 5:15] == FLOOR).all()
 
 
@@ -380,7 +380,7 @@ def test_guard_keeps_a_thin_object_that_a_large_mask_half_covers():
     lamp_part = np.zeros(lab.shape, bool)
     lamp_part[20:32, 20:23] = True  # SAM's own lamp mask covers its lower half only
     table = {WALL: ~lamp_part, LAMP: lamp_part}  # the wall mask runs over the upper half
-    plain, _ = run(lab, scripted(table), preset="erd")
+    plain, _ = run(lab, scripted(table), preset="erd", guard_share=None)
     assert (plain.labels[8:20, 20:23] == WALL).all(), "unguarded, half the lamp turns to wall"
     guarded, _ = run(lab, scripted(table), preset="erd", guard_share=0.2)
     np.testing.assert_array_equal(guarded.labels, lab)
@@ -395,7 +395,7 @@ def test_guard_keeps_an_object_whose_own_mask_took_a_neighbours_label():
     lab[32:36, 32:36] = PICTURE  # 16 px, which the wall mask covers whole
     shelf_mask = (lab == SHELF) | (lab == BOOKS)  # SAM takes the books with the shelf
     table = {WALL: lab != SHELF, SHELF: shelf_mask, BOOKS: lab == BOOKS, PICTURE: lab == PICTURE}
-    plain, _ = run(lab, scripted(table), preset="erd")
+    plain, _ = run(lab, scripted(table), preset="erd", guard_share=None)
     assert (plain.labels[10:30, 5:15] == BOOKS).all(), "unguarded, the shelf becomes books"
     guarded, _ = run(lab, scripted(table), preset="erd", guard_share=0.25)
     np.testing.assert_array_equal(guarded.labels, lab)

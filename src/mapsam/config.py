@@ -45,6 +45,16 @@ def _parser_for(tp: Any) -> Any:
     return tp
 
 
+def _or_none(parse: Any) -> Any:
+    """``parse``, but the word 'none' gives None (turns an optional setting off)."""
+
+    def parse_or_none(text: str) -> Any:
+        return None if text.strip().lower() == "none" else parse(text)
+
+    parse_or_none.__name__ = getattr(parse, "__name__", "value")  # argparse's error messages
+    return parse_or_none
+
+
 def _walk(cfg: Any) -> typing.Iterator[tuple[dataclasses.Field, Any, Any]]:
     """(field, type, default) of every leaf field; defaults come from the instance ``cfg``,
     so a parent that builds a nested config with other defaults shows those."""
@@ -66,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
             continue
         seen.add(f.name)
         flag = "--" + f.name.replace("_", "-")
-        inner, _ = _unwrap_optional(tp)
+        inner, optional = _unwrap_optional(tp)
         shown = format_size(default) if inner == tuple[int, int] and default else default
         help_text = f"{f.metadata.get('help', '')} (default: {shown})"
         choices = f.metadata.get("choices")
@@ -91,10 +101,11 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
                 help=help_text,
             )
         else:
+            parse = _parser_for(inner)
             group.add_argument(
                 flag,
                 dest=f.name,
-                type=_parser_for(inner),
+                type=_or_none(parse) if optional and not choices else parse,
                 default=default,
                 choices=choices,
                 help=help_text,

@@ -8,8 +8,10 @@ Work per frame is vectorised over blocks, never over voxels or pixels in Python:
 2. every voxel of those blocks is projected into the image (as Open3D's VoxelBlockGrid does);
    voxels in front of the measured depth or at most one truncation behind it take the
    weighted running average of the truncated SDF (Voxblox: weight 1/z^2, fading behind the
-   surface, capped); voxels inside the band |sdf| < truncation (those Kimera's ray
-   integrator visits) also take the pixel's label.
+   surface, capped); voxels inside the band |sdf| < truncation also take the pixel's label.
+   That is mapsam's choice, not Kimera's rule: with voxel carving on, Kimera's fast
+   integrator updates the labels of every voxel along the ray, free space included, so a
+   ray that passes close by a surface voxel seen from elsewhere votes on it too.
 """
 
 from __future__ import annotations

@@ -3,9 +3,10 @@
 Matrix (thesis 4.5): voxel {3, 5 cm} x SAM input {working size, full colour size} x prompting
 {calc, grid}, with the default preset. Ablations (thesis 4.3, Table 4.2) vary one option of
 the calculated strategy at one voxel size and SAM size, plus the rejection switches that go
-beyond the thesis. Every cell is a :func:`run_scene` call: DeepLab labels, maps and
-pseudo-labels are cached stage folders shared by every cell that needs them, and one
-in-memory embedding cache per scene lets every cell reuse SAM's image embeddings.
+beyond the thesis, the guard turned off, and the thesis code's prompt geometry. Every cell is
+a :func:`run_scene` call: DeepLab labels, maps and pseudo-labels are cached stage folders
+shared by every cell that needs them, and one in-memory embedding cache per scene lets every
+cell reuse SAM's image embeddings.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "+ reject coverage < 0.5": {"preset": BASELINE, "min_component_coverage": 0.5},
     "+ reject share < 0.6": {"preset": BASELINE, "min_majority_share": 0.6},
     "+ map confidence < 0.9": {"preset": BASELINE, "confidence_threshold": 0.9},
+    "- guard": {"preset": BASELINE, "guard_share": None},
+    "+ Ns area and box of the blob": {"preset": BASELINE, "area_of": "blob", "box_of": "blob"},
 }
 """Ablation name (as the thesis' tables write it) -> RefineConfig fields."""
 

@@ -4,8 +4,9 @@ A preset such as ``erd+nWm+Ns`` (the thesis' recommended baseline) names one opt
 category (thesis 4.3); :func:`parse_preset` turns it into field values. :class:`RefineConfig`
 holds the preset plus optional per-field overrides (``None`` = take the preset's value), and
 :meth:`RefineConfig.options` resolves the two into the concrete :class:`StrategyOptions` the
-strategies run with. Options outside the thesis (mask rejection, map confidence, a prompt cap)
-are plain fields, all off by default.
+strategies run with. Options outside the thesis are plain fields: mask rejection, map
+confidence and a prompt cap are off by default; the guard (see guard.py) is on, as measured.
+``area_of`` and ``box_of`` choose between the thesis' text and its code where they differ.
 """
 
 from __future__ import annotations
@@ -141,9 +142,9 @@ class RefineConfig:
         None, "with a map confidence: SAM may change only pixels below this confidence"
     )
     guard_share: float | None = option(
-        None,
+        0.25,
         "guard: a mask may repaint at most this share of another class's pseudo-label "
-        "component, unless it swallows it (see guard_whole, guard_minor; None: off)",
+        "component, unless it swallows it (see guard_whole, guard_minor; none: off)",
     )
     guard_whole: float = option(
         0.9, "guard: a mask swallows a component it covers this share of, if guard_minor holds"
