@@ -16,7 +16,7 @@ from mapsam.refinement.config import RefineConfig
 
 @dataclass
 class FramesConfig:
-    """Which frames each stage sees (DESIGN.md: evaluation on the first 80% of valid frames)."""
+    """Which frames each stage sees (evaluation: the first 80% of valid frames, as the thesis)."""
 
     size: Size = option(DEFAULT_SIZE, "working resolution of every image, WIDTHxHEIGHT")
     label_map: Path | None = option(None, "ScanNet's scannetv2-labels.combined.tsv (raw-id GT)")
