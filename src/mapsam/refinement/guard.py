@@ -62,10 +62,11 @@ class ComponentIndex:
         of_component, _ = self.coverage(mask)
         border = of_component <= cfg.guard_share
         swallowed = self.swallowed(mask, cfg) & self.swallowable
-        guarded = np.flatnonzero(~border & ~swallowed & (self.labels != label))
-        if not guarded.size:
-            return np.zeros_like(mask)
-        return mask & np.isin(self.ids, guarded)
+        guarded = ~border & ~swallowed & (self.labels != label)
+        held = np.zeros_like(mask)
+        if guarded.any():
+            held[mask] = np.concatenate([[False], guarded])[self.ids[mask] + 1]
+        return held
 
 
 def guard_masks(
