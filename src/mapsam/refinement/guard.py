@@ -54,19 +54,22 @@ class ComponentIndex:
 
     def swallowed(self, mask: np.ndarray, cfg: RefineConfig) -> np.ndarray:
         """Per component: whether ``mask`` covers it whole as a minor part of the mask."""
-        of_component, of_mask = self.coverage(mask)
-        return (of_component >= cfg.guard_whole) & (of_mask <= cfg.guard_minor)
+        return _swallowed(*self.coverage(mask), cfg)
 
     def held_back(self, mask: np.ndarray, label: int, cfg: RefineConfig) -> np.ndarray:
         """The pixels of ``mask`` in the other-class components it may not repaint."""
-        of_component, _ = self.coverage(mask)
+        of_component, of_mask = self.coverage(mask)
         border = of_component <= cfg.guard_share
-        swallowed = self.swallowed(mask, cfg) & self.swallowable
+        swallowed = _swallowed(of_component, of_mask, cfg) & self.swallowable
         guarded = ~border & ~swallowed & (self.labels != label)
         held = np.zeros_like(mask)
         if guarded.any():
             held[mask] = np.concatenate([[False], guarded])[self.ids[mask] + 1]
         return held
+
+
+def _swallowed(of_component: np.ndarray, of_mask: np.ndarray, cfg: RefineConfig) -> np.ndarray:
+    return (of_component >= cfg.guard_whole) & (of_mask <= cfg.guard_minor)
 
 
 def guard_masks(
