@@ -4,8 +4,9 @@ A preset such as ``erd+nWm+Ns`` (the thesis' recommended baseline) names one opt
 category (thesis 4.3); :func:`parse_preset` turns it into field values. :class:`RefineConfig`
 holds the preset plus optional per-field overrides (``None`` = take the preset's value), and
 :meth:`RefineConfig.options` resolves the two into the concrete :class:`StrategyOptions` the
-strategies run with. Options outside the thesis (mask rejection, map confidence, a prompt cap)
-are plain fields, all off by default.
+strategies run with. Options outside the thesis are plain fields: mask rejection, map
+confidence and a prompt cap are off by default; the guard (see guard.py) is on, as measured.
+``area_of`` and ``box_of`` choose between the thesis' text and its code where they differ.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ DEFAULT_PRESET = "erd+nWm+Ns"
 Fill = Literal["erd", "max"]
 Centroid = Literal["normal", "ib"]
 PromptType = Literal["normal", "obb", "op"]
+Geometry = Literal["pixels", "blob"]
+"""What a component's Ns area or prompt box is measured on: its class pixels (the thesis'
+text) or the dilated blob that groups them (the thesis' code)."""
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,12 @@ class RefineConfig:
     prompt: PromptType | None = option(None, "override the prompt type: normal, obb or op")
     dilation: int = option(7, "side of the square kernel that groups a class into components")
     min_area_fraction: float = option(0.001, "Ns: smallest component prompted, share of image")
+    area_of: Geometry = option(
+        "pixels", "Ns: measure a component's area on its class pixels or its dilated blob"
+    )
+    box_of: Geometry = option(
+        "pixels", "prompt box around a component's class pixels or around its dilated blob"
+    )
     multi_label_tolerance: float = option(0.01, "Nm: share of other labels a region may hold")
     grid_spacing: int | None = option(None, "grid: pixels between points (default width // 10)")
     sam_size: Size | None = option(None, "SAM input WIDTHxHEIGHT (default: the pseudo-label's)")
@@ -131,6 +141,17 @@ class RefineConfig:
     confidence_threshold: float | None = option(
         None, "with a map confidence: SAM may change only pixels below this confidence"
     )
+    guard_share: float | None = option(
+        0.25,
+        "guard: a mask may repaint at most this share of another class's pseudo-label "
+        "component, unless it swallows it (see guard_whole, guard_minor; none: off)",
+    )
+    guard_whole: float = option(
+        0.9, "guard: a mask swallows a component it covers this share of, if guard_minor holds"
+    )
+    guard_minor: float = option(
+        0.1, "guard: ... and the component makes up at most this share of the mask's pixels"
+    )
 
     def __post_init__(self) -> None:
         parse_preset(self.preset)
@@ -144,6 +165,13 @@ class RefineConfig:
             raise InputError(f"grid_spacing must be >= 1, got {self.grid_spacing}")
         if self.max_prompts is not None and self.max_prompts < 1:
             raise InputError(f"max_prompts must be >= 1, got {self.max_prompts}")
+        if self.guard_share is not None and not 0 <= self.guard_share < self.guard_whole <= 1:
+            raise InputError(
+                f"need 0 <= guard_share < guard_whole <= 1, got {self.guard_share}, "
+                f"{self.guard_whole}"
+            )
+        if not 0 <= self.guard_minor <= 1:
+            raise InputError(f"guard_minor must lie in [0, 1], got {self.guard_minor}")
 
     def options(self) -> StrategyOptions:
         """The preset with every non-None override applied."""
