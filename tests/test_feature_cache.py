@@ -141,6 +141,7 @@ def test_cached_run_killed_and_resumed_ends_with_the_same_weights(tmp_path, scen
     assert all("train_miou" in h and "val_miou" in h for h in record["head_history"])
     assert "train_miou" in record["history"][0] and record["complete"]
     assert stage_path(tmp_path / "b" / "m.pt", "head").is_file()
+    assert (tmp_path / "b" / "m.png").read_bytes()[:4] == b"\x89PNG", "the training curve"
     assert (tmp_path / "b" / "m.features" / "train" / "cache.json").is_file()
 
 

@@ -1,7 +1,7 @@
 """Refinement options on hand-made label images, with a scripted segmenter returning known masks.
 
-Each test changes one option and checks the output changes exactly as the thesis (and
-DESIGN.md) specify it. No model is loaded here.
+Each test changes one option and checks the output changes exactly as the thesis specifies
+it. No model is loaded here.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Camera geometry: the one place that knows poses, intrinsics and pixel conventions.
 
-Conventions (DESIGN.md): a pose is a 4x4 camera-to-world matrix with OpenCV camera axes (x right,
+Conventions: a pose is a 4x4 camera-to-world matrix with OpenCV camera axes (x right,
 y down, z forward); K is 3x3; pixel (u, v) = column, row, with integer coordinates at pixel
 centres; sizes are ``(width, height)``; depth is float32 metres with 0 = no measurement.
 Every function accepts numpy arrays or torch tensors (with any leading batch dimensions) and

@@ -23,21 +23,38 @@ def _fmt(v: float | None, signed: bool = False) -> str:
     return f"{v:+.1f}" if signed else f"{v:.1f}"
 
 
+def end_scores(rec: dict[str, Any]) -> dict[str, Any]:
+    """Scores at the end of a run: after the whole sequence, or for an independent run each
+    scene's own model and the mean source-validation score over those models."""
+    if rec.get("final"):
+        return rec["final"]
+    source = [
+        st["source_val_after"] for st in rec["steps"] if st.get("source_val_after") is not None
+    ]
+    return {
+        "scenes": {st["scene"]: st["after"] for st in rec["steps"]},
+        "source_val": float(np.mean(source)) if source else None,
+    }
+
+
 def adaptation_table(runs: Mapping[str, dict[str, Any]]) -> str:
-    """Markdown: per run, mean mIoU of the source model / before / after each scene, final,
-    forgetting, source-validation change and training seconds per scene."""
+    """Markdown: per run, mean mIoU of the training labels (and their margin over the model
+    before adapting), of the source model / after each scene, final, forgetting,
+    source-validation change and training seconds per scene."""
     columns = [
-        "run", "source model", "after each scene", "gain", "after sequence", "forgetting",
-        "source val (change)", "train s / scene",
+        "run", "labels (margin)", "source model", "after each scene", "gain", "after sequence",
+        "forgetting", "source val (change)", "train s / scene",
     ]  # fmt: skip
     rows = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     for name, rec in runs.items():
         s = rec.get("summary", {})
         steps = rec["steps"]
         secs = np.mean([st["train_seconds"] for st in steps]) if steps else None
-        final = rec.get("final") or {}
+        final = end_scores(rec)
         rows.append(
-            f"| {name} | {_fmt(s.get('mean_source_model'))} | {_fmt(s.get('mean_after'))} "
+            f"| {name} | {_fmt(s.get('mean_label_miou'))} "
+            f"({_fmt(s.get('mean_teacher_margin'), True)}) "
+            f"| {_fmt(s.get('mean_source_model'))} | {_fmt(s.get('mean_after'))} "
             f"| {_fmt(s.get('mean_gain'), True)} | {_fmt(s.get('mean_final'))} "
             f"| {_fmt(s.get('forgetting'), True)} | {_fmt(final.get('source_val'))} "
             f"({_fmt(s.get('source_val_change'), True)}) | {_fmt(secs)} |"
@@ -63,11 +80,11 @@ def adaptation_figure(runs: Mapping[str, dict[str, Any]]) -> bytes:
     for name, rec in runs.items():
         after = {st["scene"]: st["after"] for st in rec["steps"]}
         series_now[name] = [after.get(s) for s in scenes]
-        final = rec.get("final") or {"scenes": {}}
+        final = end_scores(rec)
         series_end[name] = [final["scenes"].get(s) for s in scenes] + [final.get("source_val")]
     panels = (
         (axes[0], scenes, series_now, "right after adapting on each scene"),
-        (axes[1], [*scenes, SOURCE_VAL], series_end, "after the whole sequence (forgetting)"),
+        (axes[1], [*scenes, SOURCE_VAL], series_end, "at the end (sequence / own model)"),
     )
     for ax, groups, series, title in panels:
         width = 0.8 / len(series)

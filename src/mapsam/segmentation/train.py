@@ -31,8 +31,9 @@ from mapsam.data.selection import select_frames
 from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.io import read_json, write_json
+from mapsam.io import read_json, write_bytes, write_json
 from mapsam.progress import progress
+from mapsam.report.training import training_curve
 from mapsam.segmentation.checkpoint import load_weights, read_file, save_checkpoint
 from mapsam.segmentation.config import RUNTIME_FIELDS, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import (
@@ -432,6 +433,7 @@ def train_source(
                 half=cfg.half,
             )
             _write_summary(out, cfg.backbone, record, head_history, head.validation, True)
+            write_bytes(out.with_suffix(".png"), training_curve({"history": head_history}))
             return TrainResult(model, head_history, head.validation)
     dataset = SegmentationDataset(train_samples, cfg.augment, seed=cfg.train.seed)
     evaluators: dict[str, Evaluator] = {}
@@ -453,7 +455,9 @@ def train_source(
         save_half=cfg.half,
         evaluators=evaluators,
     )
+    summary = read_json(summary_path(out), "training record")
     if head_history:
-        summary = read_json(summary_path(out), "training record")
-        write_json(summary_path(out), {**summary, "head_history": head_history})
+        summary = {**summary, "head_history": head_history}
+        write_json(summary_path(out), summary)
+    write_bytes(out.with_suffix(".png"), training_curve(summary))
     return result

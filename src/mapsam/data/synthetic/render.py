@@ -192,7 +192,7 @@ def opencv_projection(
 ) -> np.ndarray:
     """OpenGL clip matrix for OpenCV camera coordinates (x right, y down, z forward) and K.
 
-    Pixel centres sit at integer coordinates (DESIGN.md), i.e. at window x = u + 0.5; image
+    Pixel centres sit at integer coordinates (mapsam.camera), i.e. at window x = u + 0.5; image
     rows grow downwards, so the rendered buffer is flipped vertically on readback.
     """
     w, h = size
