@@ -31,7 +31,7 @@ LOCK_FILE = ".mapsam.lock"
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 def _is_json_object(path: Path) -> bool:
