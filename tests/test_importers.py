@@ -121,7 +121,7 @@ def test_sens_extrinsics_are_kept_and_depth_is_moved_into_the_colour_camera(tmp_
 # -- 7-Scenes -------------------------------------------------------------------------------
 def test_7scenes_round_trip_with_invalid_depth(tmp_path, capsys):
     rng = np.random.default_rng(3)
-    colors, depths = images(3, size=(64, 48))
+    colors, depths = images(3, size=(640, 480))  # the size the default intrinsics describe
     depths[1][:5] = 65535  # 7-Scenes' "no measurement"
     poses = [random_pose(rng) for _ in range(3)]
     write_7scenes(tmp_path / "seq-01", colors, depths, poses)
@@ -166,7 +166,7 @@ def tum_sequence(root, rgb_offset=0.0, depth_offset=0.011):
     """Colour at ~30 Hz, depth 11 ms later, motion capture at 100 Hz, all on their own clocks;
     the 4th colour image has no depth within 20 ms."""
     rng = np.random.default_rng(4)
-    colors, depths = images(5, size=(64, 48))
+    colors, depths = images(5, size=(640, 480))  # the size TUM's calibration describes
     depths = [(d.astype(np.uint32) * 5).clip(0, 65535).astype(np.uint16) for d in depths]
     t0 = 1305031102.175304
     rgb_stamps = [t0 + rgb_offset + 0.0333 * k for k in range(5)]

@@ -237,7 +237,7 @@ def test_the_trust_flag_the_checkpoint_error_names_is_one_run_takes(tmp_path):
     torch.save({"state_dict": {"w": torch.zeros(1)}, "hparams": Opaque()}, tmp_path / "p.ckpt")
     with pytest.raises(InputError, match="`run` and `experiment` take --trust-checkpoint"):
         read_file(tmp_path / "p.ckpt")
-    args = build_parser().parse_args(
+    args = build_parser("run").parse_args(
         ["run", "s", "--checkpoint", "c.pt", "--out", "o", "--trust-checkpoint"]
     )
     assert from_args(RunConfig, args).network.trust_checkpoint

@@ -13,13 +13,14 @@ from __future__ import annotations
 import argparse
 
 from mapsam.cli.common import add_scene_arguments, print_json
-from mapsam.config import add_arguments
-from mapsam.mapping.config import RenderConfig
 
 HELP = "ray cast a semantic map into a scene's frames"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.config import add_arguments
+    from mapsam.mapping.config import RenderConfig  # the mapping package imports torch
+
     p = sub.add_parser("render", help=HELP)
     p.add_argument("map", help="map file written by 'mapsam map'")
     p.add_argument("scene", help="scene folder (ScanNet layout) whose poses are rendered")
@@ -46,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.errors import InputError
     from mapsam.io import write_json
     from mapsam.mapping import SemanticMap
+    from mapsam.mapping.config import RenderConfig
     from mapsam.output_folder import owned_folder
     from mapsam.progress import progress
 
