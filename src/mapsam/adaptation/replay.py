@@ -14,16 +14,7 @@ import numpy as np
 
 from mapsam.adaptation.config import ReplayConfig
 from mapsam.segmentation.dataset import LabelledFrame
-from mapsam.segmentation.train import Plan
-
-
-def spread(items: Sequence, n: int) -> list:
-    """``n`` items evenly spaced over ``items`` (all of them when there are fewer)."""
-    if n >= len(items):
-        return list(items)
-    if n <= 0:
-        return []
-    return [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
+from mapsam.segmentation.train import Plan, spread
 
 
 def replay_pool(

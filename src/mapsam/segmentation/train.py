@@ -310,11 +310,13 @@ def source_samples(
     return train, val
 
 
-def spread(n: int, k: int) -> list[int]:
-    """``k`` indices spread evenly over ``range(n)`` (all of them when k >= n)."""
-    if k >= n:
-        return list(range(n))
-    return np.linspace(0, n - 1, k).round().astype(int).tolist()
+def spread(items: Sequence, n: int) -> list:
+    """``n`` items evenly spaced over ``items`` (all of them when there are fewer)."""
+    if n >= len(items):
+        return list(items)
+    if n <= 0:
+        return []
+    return [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
 
 
 def stage_path(checkpoint: Path, stage: str) -> Path:
@@ -368,7 +370,7 @@ def train_head(
         )
         evaluators["val"] = lambda m: evaluate_cached(m, val_cache)
     if cfg.train_eval:
-        subset = spread(len(train_cache), cfg.train_eval)
+        subset = spread(range(len(train_cache)), cfg.train_eval)
         evaluators["train"] = lambda m: evaluate_cached(m, train_cache, subset)
     stage_cfg = dataclasses.replace(
         cfg.train,
@@ -443,7 +445,7 @@ def train_source(
     evaluators: dict[str, Evaluator] = {}
     if cfg.train_eval:
         device = pick_device(cfg.train.device)
-        subset = [train_samples[i] for i in spread(len(train_samples), cfg.train_eval)]
+        subset = spread(train_samples, cfg.train_eval)
         evaluators["train"] = lambda m: evaluate(
             Segmenter(m, device, batch_size=cfg.train.batch_size), subset
         )
