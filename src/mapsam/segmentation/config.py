@@ -90,6 +90,11 @@ class SourceConfig:
     size: Size = option((320, 240), "working resolution WIDTHxHEIGHT of training and validation")
     every: int = option(1, "take every k-th frame of each scene")
     pretrained: bool = option(True, "start from the embedded ImageNet weights (efficientnet)")
+    init: str | None = option(
+        None,
+        "start from this checkpoint's weights instead (a warm restart: training goes on with a "
+        "fresh schedule; no head stage)",
+    )
     half: bool = option(False, "store the final weights as float16 (half the file size)")
     train_eval: int = option(
         0, "also score this many training frames (spread evenly) every epoch (0 = off)"

@@ -34,7 +34,12 @@ from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_bytes, write_json
 from mapsam.progress import progress
 from mapsam.report.training import training_curve
-from mapsam.segmentation.checkpoint import load_weights, read_file, save_checkpoint
+from mapsam.segmentation.checkpoint import (
+    load_checkpoint,
+    load_weights,
+    read_file,
+    save_checkpoint,
+)
 from mapsam.segmentation.config import RUNTIME_FIELDS, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import (
     IGNORE_INDEX,
@@ -48,6 +53,7 @@ from mapsam.segmentation.feature_cache import (
     evaluate_cached,
     head_logits,
     upsample,
+    weights_hash,
 )
 from mapsam.segmentation.inference import Segmenter, evaluate
 from mapsam.segmentation.model import build_model
@@ -424,7 +430,17 @@ def train_source(
         "classes": nyu40.NUM_CLASSES,
     }
     seed_everything(cfg.train.seed)
-    model = build_model(cfg.backbone, pretrained=cfg.pretrained)
+    if cfg.init is not None:
+        if cfg.head.cache_features:
+            raise InputError(
+                "--init and --cache-features exclude each other: the head stage trains a head on "
+                "ImageNet features, a warm restart goes on from a trained network"
+            )
+        start = load_checkpoint(cfg.init, cfg.backbone)
+        model = start.model
+        record["init_sha256"] = weights_hash(model)
+    else:
+        model = build_model(cfg.backbone, pretrained=cfg.pretrained)
     head_history: list[dict[str, Any]] = []
     if cfg.head.cache_features:
         head = train_head(model, train_samples, val_samples, cfg, out, record, on_epoch)
