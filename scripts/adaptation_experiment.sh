@@ -4,9 +4,11 @@
 # EVERY-th frame rendered and refined: >= 150 training frames per scene with the defaults), then
 # adapted in the runs below. Every run scores the unadapted model too ("no adaptation").
 #   independent (the thesis code's protocol: each scene from the source model, no replay):
-#     refined labels with batch norm per domain, adapted in one set, or frozen; pseudo-labels
+#     refined labels with batch norm per domain (and, from the same training, adapted in one
+#     set) or frozen; pseudo-labels
 #   sequential (scene after scene with replay of earlier scenes and 10% of the source set):
-#     refined labels with batch norm per domain, adapted in one set; pseudo-labels
+#     refined labels with batch norm per domain or adapted in one set; pseudo-labels
+# RUNS="name ..." runs only those (see ALL below); the report takes every finished run.
 # Needs the source training and validation scenes the checkpoint was trained on, for replay
 # and for scoring the source (SOURCE_TRAIN, SOURCE_VAL). Re-running resumes every step.
 set -euo pipefail
@@ -34,17 +36,28 @@ run() {  # NAME FLAGS...
     shift
     "$MAPSAM" adapt "${SCENES[@]}" "${common[@]}" "$@" --out "$OUT/$name"
 }
-run independent_refined --mode independent --labels refined --bn domain
-run independent_refined_bn_adapt --mode independent --labels refined --bn adapt
-run independent_refined_bn_frozen --mode independent --labels refined --bn frozen
-run independent_pseudo --mode independent --labels pseudo --bn domain
-run sequential_refined --mode sequential --labels refined --bn domain
-run sequential_refined_bn_adapt --mode sequential --labels refined --bn adapt
-run sequential_pseudo --mode sequential --labels pseudo --bn domain
-RUNS=(independent_refined independent_refined_bn_adapt independent_refined_bn_frozen
-      independent_pseudo sequential_refined sequential_refined_bn_adapt sequential_pseudo)
-"$MAPSAM" adapt-report "${RUNS[@]/#/$OUT/}" \
-    --names "independent, refined, BN per domain" "independent, refined, BN adapted" \
-    "independent, refined, BN frozen" "independent, pseudo, BN per domain" \
-    "sequential + replay, refined, BN per domain" "sequential + replay, refined, BN adapted" \
-    "sequential + replay, pseudo, BN per domain" --out "$OUT/report"
+# name|flags|label in the table. The independent BN-per-domain run also scores the source with
+# the adapted statistics: the same training as --bn adapt, so that run is not repeated.
+ALL=(
+    "independent_refined|--mode independent --labels refined --bn domain|independent, refined, BN per domain"
+    "independent_pseudo|--mode independent --labels pseudo --bn domain|independent, pseudo, BN per domain"
+    "sequential_refined|--mode sequential --labels refined --bn domain|sequential + replay, refined, BN per domain"
+    "independent_refined_bn_frozen|--mode independent --labels refined --bn frozen|independent, refined, BN frozen"
+    "sequential_refined_bn_adapt|--mode sequential --labels refined --bn adapt|sequential + replay, refined, BN adapted"
+    "sequential_pseudo|--mode sequential --labels pseudo --bn domain|sequential + replay, pseudo, BN per domain"
+)
+RUNS=${RUNS:-all}  # e.g. RUNS="independent_refined independent_pseudo"
+DONE=()
+NAMES=()
+for entry in "${ALL[@]}"; do
+    IFS='|' read -r name flags label <<<"$entry"
+    if [ "$RUNS" = all ] || [[ " $RUNS " == *" $name "* ]]; then
+        # shellcheck disable=SC2086
+        run "$name" $flags
+    fi
+    if [ -f "$OUT/$name/adapt.json" ]; then
+        DONE+=("$OUT/$name")
+        NAMES+=("$label")
+    fi
+done
+"$MAPSAM" adapt-report "${DONE[@]}" --names "${NAMES[@]}" --out "$OUT/report"

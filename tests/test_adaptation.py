@@ -291,6 +291,14 @@ def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp
     assert both["steps"][1]["before"] == both["baseline"]["scenes"]["target_1"]
     assert both["steps"][1]["after"] == alone["steps"][0]["after"]
     assert "final" not in both and "source_val_change" in both["summary"]
+    # The same training under --bn adapt: its source score is what the domain run records for it.
+    cfg.bn = "adapt"
+    plain = adapt_sequence(scenes[1:], ckpt, tmp_path / "adapt", cfg, [source], [source])
+    assert plain["steps"][0]["after"] == alone["steps"][0]["after"]
+    assert plain["steps"][0]["source_val_after"] == pytest.approx(
+        alone["steps"][0]["source_val_after_adapted_bn"]
+    )
+    assert "source_val_change_adapted_bn" in both["summary"]
     assert both["summary"]["mean_teacher_margin"] == pytest.approx(
         np.mean([s["label_miou"] - s["before"] for s in both["steps"]])
     )

@@ -153,6 +153,41 @@ def test_head_only_run_writes_the_final_checkpoint(tmp_path, scene_dir):
     assert record["complete"] and len(record["history"]) == 2 and result.validation["pixels"] > 0
 
 
+def test_warm_restart_starts_from_the_given_checkpoint(tmp_path, scene_dir):
+    cfg = _cached_config()
+    cfg.train.epochs = 0
+    first = train_source([scene_dir], tmp_path / "a.pt", cfg, [scene_dir]).model
+    restart = SourceConfig(
+        size=SIZE, init=str(tmp_path / "a.pt"), train=TrainConfig(epochs=1, batch_size=3, lr=0.0)
+    )
+    again = train_source([scene_dir], tmp_path / "b.pt", restart, [scene_dir]).model
+    weights = {k: v for k, v in again.state_dict().items() if "running" not in k}
+    for k, v in weights.items():  # lr 0: only batch-norm statistics may move
+        if v.is_floating_point():
+            assert torch.equal(v, first.state_dict()[k]), k
+    record = json.loads((tmp_path / "b.json").read_text())
+    assert "init_sha256" in record["config"]
+    # The record carries the epochs that made the starting point, for the curve of the chain.
+    assert [(e["stage"], e["run"]) for e in record["earlier_history"]] == [("head", 0)] * 2
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(InputError, match="exclude each other"):
+        train_source(
+            [scene_dir],
+            tmp_path / "c.pt",
+            SourceConfig(
+                size=SIZE, init=str(tmp_path / "a.pt"), head=HeadStageConfig(cache_features=True)
+            ),
+            [scene_dir],
+        )
+    with pytest.raises(InputError, match=r"missing\.pt"):
+        train_source(
+            [scene_dir],
+            tmp_path / "d.pt",
+            SourceConfig(size=SIZE, init=str(tmp_path / "missing.pt")),
+            [scene_dir],
+        )
+
+
 def test_cli_evaluate_groups_scenes_by_domain(tmp_path, scene_dir, model, capsys):
     from mapsam.segmentation.checkpoint import save_checkpoint
 

@@ -223,6 +223,9 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
     independent = [s["source_val_after"] for s in steps if s.get("source_val_after") is not None]
     if independent and base is not None:
         out["source_val_change"] = _mean(independent) - base
+        adapted = [s.get("source_val_after_adapted_bn") for s in steps]
+        if all(v is not None for v in adapted):
+            out["source_val_change_adapted_bn"] = _mean(adapted) - base
     final = record.get("final")
     if final:
         out["mean_final"] = _mean(list(final["scenes"].values()))
@@ -296,7 +299,7 @@ def adapt_sequence(
         if cfg.mode == "independent":
             model.load_state_dict(source_weights)
             weights = Path(checkpoint)
-        if cfg.bn == "domain":  # train from this domain's statistics so far
+        if cfg.bn == "domain" and cfg.mode == "sequential":  # go on from this domain's so far
             apply_bn_state(model, domain_bn.get(domain, source_bn))
         if labeller is not None:
             label_dir = labeller(scene.root, model, weights)
@@ -351,6 +354,10 @@ def adapt_sequence(
         }
         if cfg.mode == "independent":  # each scene's model is its own: score and keep it here
             step["source_val_after"] = score(model, source_val_frames, device)
+            if adapted_bn is not None:  # the same run under --bn adapt: adapted statistics
+                step["source_val_after_adapted_bn"] = score(
+                    model, source_val_frames, device, adapted_bn
+                )
             step["model"] = str(
                 save_model(root / MODELS_DIR / f"{scene.name}.pt", model, ckpt.backbone,
                            run_record, {domain: adapted_bn} if adapted_bn else {}).relative_to(root)

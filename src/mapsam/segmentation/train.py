@@ -325,6 +325,18 @@ def spread(items: Sequence, n: int) -> list:
     return [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
 
 
+def earlier_epochs(init: Path, metrics: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every epoch that made the checkpoint a warm restart starts from, oldest first, each
+    tagged with its ``run`` (0 = the first), from its record (``CKPT.json``) or, without one,
+    the history the checkpoint holds; so the curve of a chain of restarts shows all of it."""
+    path = summary_path(init)
+    record = read_json(path, "training record") if path.is_file() else metrics
+    chain = list(record.get("earlier_history", []))
+    run = 1 + max((e.get("run", 0) for e in chain), default=-1)
+    chain += [{**h, "stage": "head", "run": run} for h in record.get("head_history", [])]
+    return chain + [{**h, "run": run} for h in record.get("history", [])]
+
+
 def stage_path(checkpoint: Path, stage: str) -> Path:
     """Where a stage of source training keeps its own checkpoint: ``model.head.pt``."""
     return checkpoint.with_name(f"{checkpoint.stem}.{stage}{checkpoint.suffix}")
@@ -439,8 +451,10 @@ def train_source(
         start = load_checkpoint(cfg.init, cfg.backbone)
         model = start.model
         record["init_sha256"] = weights_hash(model)
+        earlier = earlier_epochs(Path(cfg.init), start.metrics)
     else:
         model = build_model(cfg.backbone, pretrained=cfg.pretrained)
+        earlier = []
     head_history: list[dict[str, Any]] = []
     if cfg.head.cache_features:
         head = train_head(model, train_samples, val_samples, cfg, out, record, on_epoch)
@@ -478,8 +492,8 @@ def train_source(
         evaluators=evaluators,
     )
     summary = read_json(summary_path(out), "training record")
-    if head_history:
-        summary = {**summary, "head_history": head_history}
+    if head_history or earlier:
+        summary = {**summary, "head_history": head_history, "earlier_history": earlier}
         write_json(summary_path(out), summary)
     write_bytes(out.with_suffix(".png"), training_curve(summary))
     return result
