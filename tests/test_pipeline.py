@@ -88,7 +88,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, clean_run, monkeypa
     monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.integrate", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.render", fail)
-    monkeypatch.setattr("mapsam.refinement.refine_image", fail)
+    monkeypatch.setattr("mapsam.refinement.overlap.refine_frames", fail)
     again = run_pipeline([scene], run, config(ckpt))
     assert again["scenes"][scene.name]["evaluation"] == m["evaluation"]
 

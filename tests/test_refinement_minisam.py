@@ -12,7 +12,7 @@ import pytest
 
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.refinement import RefineConfig, prepare_frame, refine, refine_image
-from mapsam.refinement.minisam import MinisamSegmenter
+from mapsam.refinement.minisam import MAX_BATCH, MinisamSegmenter
 from mapsam.refinement.segmenter import Prompt, available_cores
 from mapsam.refinement.shapes import blocky, render_shapes
 
@@ -74,3 +74,27 @@ def test_full_colour_resolution_sam_input(minisam):
     result = refine_image(minisam, rgb, pseudo, RefineConfig(sam_size=(1296, 968)))
     assert result.winner.shape == (968, 1296) and result.labels.shape == (240, 320)
     assert miou(result.labels, gt) > miou(pseudo, gt) + 0.03
+
+
+def test_batched_decoding_gives_the_masks_of_one_call_per_prompt(minisam):
+    rgb, _ = render_shapes((160, 120), seed=4)
+    predictor = prepare_frame(minisam, rgb)
+    prompts = [
+        Prompt(point=(40.0, 30.0), box=(20.0, 10.0, 70.0, 60.0)),
+        Prompt(point=(120.0, 90.0)),
+        Prompt(box=(80.0, 50.0, 150.0, 110.0)),
+        Prompt(point=(10.0, 100.0)),
+        Prompt(point=(100.0, 40.0), box=(90.0, 20.0, 130.0, 70.0)),
+        Prompt(point=(60.0, 80.0)),
+        Prompt(point=(140.0, 20.0), box=(120.0, 5.0, 155.0, 45.0)),
+    ]
+    single = MinisamSegmenter(threads=minisam.threads, max_batch=1).predict(
+        predictor.embedding, prompts
+    )
+    for max_batch in (2, MAX_BATCH):  # chunked kinds, and every kind in one call
+        batched = MinisamSegmenter(threads=minisam.threads, max_batch=max_batch).predict(
+            predictor.embedding, prompts
+        )
+        np.testing.assert_array_equal(batched.masks, single.masks)
+        np.testing.assert_allclose(batched.scores, single.scores, atol=1e-5)
+    assert single.masks.any(axis=(1, 2)).all()

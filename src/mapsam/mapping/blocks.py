@@ -5,7 +5,8 @@ A block is ``R^3`` voxels (R = block_resolution) stored as one row of each field
 index is a dense int64 grid over the blocks' bounding box holding each block's slot (-1 = not
 allocated): one cell per block is cheap (a 10 x 10 x 3 m room at 3 cm has ~23k cells), and a
 lookup is one gather, with no hashing, on the CPU and on CUDA alike. The index grows (with a
-margin) when a frame reaches outside it; field storage grows by 1.5x, so appends are amortised.
+margin) when a frame reaches outside it; field storage doubles, so appends are amortised (each
+growth copies the used blocks once and zeroes only the new ones).
 Global voxel ``g`` (integer) covers ``[g, g + 1) * voxel_size`` in world coordinates.
 """
 
@@ -21,10 +22,18 @@ MAX_INDEX_CELLS = 1 << 22
 """Largest coarse index (e.g. 256 x 256 x 64 blocks: 60 x 60 x 15 m at 3 cm voxels, 32 MiB
 plus 128 MiB of half-block stamps); cell numbers stay exact in float32 (ray casting computes
 them so), and a larger extent is a bug in the poses."""
-GROWTH = 1.5
+GROWTH = 2
 INDEX_MARGIN = 4
 """Blocks of slack added on each side when the index grows, so that it rarely grows again;
 the outermost layer is never allocated, so rays clipped to the inner box need no bounds test."""
+
+
+def _grown(tensor: torch.Tensor, capacity: int, used: int) -> torch.Tensor:
+    """``tensor`` with ``capacity`` rows: its first ``used`` rows copied, the rest zero."""
+    out = tensor.new_empty((capacity, *tensor.shape[1:]))
+    out[:used].copy_(tensor[:used])
+    out[used:].zero_()
+    return out
 
 
 @dataclass(frozen=True)
@@ -200,11 +209,9 @@ class BlockGrid:
         if needed <= self.capacity:
             return
         capacity = max(needed, int(self.capacity * GROWTH) + 1)
-        extra = capacity - self.capacity
-        self.coords = torch.cat([self.coords, self.coords.new_zeros((extra, 3))])
+        self.coords = _grown(self.coords, capacity, self.count)
         for name, tensor in self.data.items():
-            pad = tensor.new_zeros((extra, *tensor.shape[1:]))
-            self.data[name] = torch.cat([tensor, pad])
+            self.data[name] = _grown(tensor, capacity, self.count)
 
     # -- voxel lookup -------------------------------------------------------------------
     def lookup_voxels(self, voxels: torch.Tensor) -> torch.Tensor:

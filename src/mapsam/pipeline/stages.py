@@ -132,26 +132,33 @@ def refine(
     segmenter,
     cache,
 ) -> dict:
-    """SAM-refined labels of every frame's pseudo-label (``rgb_scene`` gives the SAM image)."""
+    """SAM-refined labels of every frame's pseudo-label (``rgb_scene`` gives the SAM image).
+
+    The next frame is read and embedded while this one decodes (recorded seconds are wall time
+    between frames; the encoder seconds overlap them)."""
     from mapsam.io import write_json
-    from mapsam.refinement import refine_image
+    from mapsam.refinement.overlap import FrameInputs, refine_frames
 
     stage.begin()
     todo = stage.todo(ids)
     if not todo and stage.complete:
         return stage.summary
-    for i in progress(todo, f"{scene.name}: refine"):
-        start = time.perf_counter()
+
+    def load(i: int) -> FrameInputs:
         conf = None
         if refine_cfg.confidence_threshold is not None:
             conf = read_confidence(pseudo_dir, i)
-        result = refine_image(
-            segmenter, rgb_scene.read_rgb(i), read_labels(pseudo_dir, i), refine_cfg, conf, cache
-        )
+        return FrameInputs(rgb_scene.read_rgb(i), read_labels(pseudo_dir, i), conf)
+
+    start = time.perf_counter()
+    refined = refine_frames(segmenter, todo, load, refine_cfg, cache)
+    for i, result in progress(refined, f"{scene.name}: refine", total=len(todo)):
         write_json(stage.path / RECORDS_DIR / f"{i}.json", {"frame": i, **result.record()})
         write_labels(stage.path, i, result.labels)
         counts = {"prompt_count": len(result.plans), **result.seconds}
-        stage.record([i], time.perf_counter() - start, counts)
+        now = time.perf_counter()
+        stage.record([i], now - start, counts)
+        start = now
     summary = stage.timing()
     n = max(summary["frames_computed"], 1)
     totals = stage.totals

@@ -6,6 +6,11 @@ frame is embedded once per size and shared by the strategies, as in a real run; 
 strategy's total counts the encoder, i.e. what one strategy alone would cost per frame.
 mIoU before and after is reported as a sanity check, not as a result. Means are over frames;
 ``fastest_total_ms`` is the least disturbed frame, for machines shared with other work.
+Before and after in one run: ``decoder_one_per_call_ms`` decodes the same prompts again one per
+decoder call (the decoder as shipped) and ``one_per_call_total_ms`` is the frame's sequential
+total with it. ``overlapped_ms_per_frame`` runs the same frames through the pipeline's loop,
+which embeds the next frame while this one decodes (:mod:`mapsam.refinement.overlap`): the mean
+time between consecutive refined frames after the first, i.e. a long run's wall time per frame.
 """
 
 from __future__ import annotations
@@ -17,9 +22,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from mapsam.camera import format_size, parse_size
+from mapsam.camera import Size, format_size, parse_size
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
+from mapsam.refinement.minisam import MAX_BATCH
+from mapsam.refinement.overlap import FrameInputs, refine_frames
 from mapsam.refinement.refiner import prepare_frame, refine
 from mapsam.refinement.shapes import blocky, render_shapes
 
@@ -42,21 +49,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--preset", default=DEFAULT_PRESET, help="calc preset (default: %(default)s)"
     )
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
+    parser.add_argument(
+        "--decoder-batch",
+        type=int,
+        default=None,
+        help=f"prompts per decoder call (default: {MAX_BATCH} on CUDA, 1 on the CPU)",
+    )
     parser.add_argument("--model-dir", default=None, help="model cache root (see mapsam refine)")
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from mapsam.refinement.minisam import MinisamSegmenter
 
-    segmenter = MinisamSegmenter(args.model_dir, threads=args.threads)
+    segmenter = MinisamSegmenter(args.model_dir, threads=args.threads, max_batch=args.decoder_batch)
+    one_per_call = MinisamSegmenter(args.model_dir, threads=args.threads, max_batch=1)
     start = time.perf_counter()
     results: dict[str, Any] = {}
     for size in args.sizes:
         acc: dict[str, dict[str, list[float]]] = {s: {} for s in args.strategies}
-        for seed in range(args.frames):
-            rgb, gt = render_shapes(size, seed)
-            gt = cv2.resize(gt, LABEL_SIZE, interpolation=cv2.INTER_NEAREST)
-            pseudo = blocky(gt)
+        frames = [_frame(size, seed) for seed in range(args.frames)]
+        for rgb, gt, pseudo in frames:
             predictor = prepare_frame(segmenter, rgb, size)
             for strategy in args.strategies:
                 cfg = RefineConfig(strategy=strategy, preset=args.preset)
@@ -64,6 +76,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 row = {f"{k}_ms": 1000 * v for k, v in result.seconds.items()}
                 row["encoder_ms"] = 1000 * predictor.encoder_seconds
                 row["total_ms"] = sum(row.values())
+                prompts = [plan.prompt for plan in result.plans]
+                tick = time.perf_counter()
+                one_per_call.predict(predictor.embedding, prompts)
+                row["decoder_one_per_call_ms"] = 1000 * (time.perf_counter() - tick)
+                row["one_per_call_total_ms"] = (
+                    row["total_ms"] - row["decoder_ms"] + row["decoder_one_per_call_ms"]
+                )
                 row["prompts"] = len(result.plans)
                 row["miou_pseudo"] = ConfusionMatrix().update(pseudo, gt).miou
                 row["miou_refined"] = ConfusionMatrix().update(result.labels, gt).miou
@@ -73,13 +92,33 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             mean = {k: round(float(np.mean(v)), 3 if "miou" in k else 1) for k, v in rows.items()}
             mean["decoder_ms_per_prompt"] = round(mean["decoder_ms"] / max(mean["prompts"], 1), 1)
             mean["fastest_total_ms"] = round(min(rows["total_ms"]), 1)  # least disturbed frame
+            cfg = RefineConfig(strategy=strategy, preset=args.preset, sam_size=size)
+            mean["overlapped_ms_per_frame"] = round(_overlapped_ms(segmenter, frames, cfg), 1)
             results[f"{strategy}@{format_size(size)}"] = mean
     return {
         "backend": segmenter.model_id,
         "threads": segmenter.threads,
+        "decoder_batch": segmenter.max_batch,
         "preset": args.preset,
         "frames_per_size": args.frames,
         "label_size": format_size(LABEL_SIZE),
         "per_frame": results,
         "wall_seconds": round(time.perf_counter() - start, 1),
     }
+
+
+def _frame(size: Size, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A drawn frame at ``size``: colour, GT at the label size and its blocky pseudo-label."""
+    rgb, gt = render_shapes(size, seed)
+    gt = cv2.resize(gt, LABEL_SIZE, interpolation=cv2.INTER_NEAREST)
+    return rgb, gt, blocky(gt)
+
+
+def _overlapped_ms(segmenter, frames: list, cfg: RefineConfig) -> float:
+    """Mean ms between consecutive results of the overlapped loop, after the first."""
+    inputs = [FrameInputs(rgb, pseudo) for rgb, _, pseudo in frames]
+    stamps = [
+        time.perf_counter()
+        for _ in refine_frames(segmenter, range(len(inputs)), inputs.__getitem__, cfg)
+    ]
+    return 1000 * float(np.mean(np.diff(stamps))) if len(stamps) > 1 else float("nan")

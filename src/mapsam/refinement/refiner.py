@@ -7,7 +7,8 @@ size, so it drops in wherever the pseudo-label was used. The colour image and th
 may differ in size only by a common scale (same aspect ratio within 1%).
 
 :func:`prepare_frame` embeds a frame once; :func:`refine` may then run any number of strategies
-and presets on the same :class:`FramePredictor`.
+and presets on the same :class:`FramePredictor`. Over a sequence of frames,
+:func:`mapsam.refinement.overlap.refine_frames` embeds the next frame while this one decodes.
 """
 
 from __future__ import annotations
@@ -180,6 +181,21 @@ def refine(
     return RefineResult(labels, cfg, plans, decisions, winner, seconds)
 
 
+def embed_for_refining(
+    segmenter: PromptableSegmenter,
+    rgb: np.ndarray,
+    pseudo: np.ndarray,
+    cfg: RefineConfig,
+    cache: EmbeddingCache | None = None,
+) -> FramePredictor:
+    """The frame embedded at the size ``refine`` will use for ``pseudo`` under ``cfg``."""
+    rgb = check_rgb(rgb, "colour image")
+    pseudo = nyu40.check_label_image(pseudo, "pseudo-label")
+    check_same_aspect(_size_of(rgb), _size_of(pseudo), "colour image and pseudo-label")
+    size = tuple(cfg.sam_size) if cfg.sam_size else _size_of(pseudo)
+    return prepare_frame(segmenter, rgb, size, cache)
+
+
 def refine_image(
     segmenter: PromptableSegmenter,
     rgb: np.ndarray,
@@ -189,11 +205,7 @@ def refine_image(
     cache: EmbeddingCache | None = None,
 ) -> RefineResult:
     """Embed and refine one frame (``cfg.sam_size`` or the pseudo-label's size)."""
-    rgb = check_rgb(rgb, "colour image")
-    pseudo = nyu40.check_label_image(pseudo, "pseudo-label")
-    check_same_aspect(_size_of(rgb), _size_of(pseudo), "colour image and pseudo-label")
-    size = tuple(cfg.sam_size) if cfg.sam_size else _size_of(pseudo)
-    predictor = prepare_frame(segmenter, rgb, size, cache)
+    predictor = embed_for_refining(segmenter, rgb, pseudo, cfg, cache)
     result = refine(predictor, pseudo, cfg, confidence)
     result.seconds["encoder"] = predictor.encoder_seconds
     return result
