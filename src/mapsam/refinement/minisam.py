@@ -8,9 +8,8 @@ memory (the file on disk, and so its checksum, stays as shipped), so one call de
 are those of one call per prompt (checked by the tests). On onnxruntime's CPU provider a batch
 is slower per prompt than one call per prompt (the decoder is compute-bound, and a batch's
 4096-token activations no longer fit in the cache; see docs/refinement.md), so batches are the
-default only on CUDA. Preprocessing follows the package's own
-JavaScript: longest side resized to 1024, normalised per channel on 0-255 pixels, zero-padded
-bottom/right.
+default only on CUDA. Preprocessing follows the package's own JavaScript: longest side resized
+to 1024, normalised per channel on 0-255 pixels, zero-padded bottom/right.
 """
 
 from __future__ import annotations
