@@ -299,7 +299,7 @@ def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp
 def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_path, capsys):
     from mapsam.adaptation.sequence import MODEL_FILE
     from mapsam.segmentation.bn_domains import bn_state
-    from mapsam.segmentation.inference import Segmenter
+    from mapsam.segmentation.inference import Labeler
 
     scenes, source, labels_run, ckpt = inputs
     cfg = config(labels_run)
@@ -314,9 +314,9 @@ def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_pat
     # Scoring a target scene picks its statistics; "source" forces the model's own.
     scene = Scene(scenes[0], size=SIZE)
     rgb = np.stack([scene.read_rgb(i) for i in scene.frame_ids[:4]])
-    auto = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains)
-    plain = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
-    by_name = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="target_0")
+    auto = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains)
+    plain = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
+    by_name = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="target_0")
     assert auto.domain_for(scene) == "target_0" and plain.domain_for(scene) == "source"
     assert torch.equal(auto.predict(rgb, scene).probs, by_name.predict(rgb).probs)
     assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
@@ -324,7 +324,7 @@ def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_pat
     assert rec["final"]["source_val"] is not None
     # An unknown domain is refused before any work, naming the known ones.
     with pytest.raises(InputError, match="no batch-norm statistics for domain 'kitchen'"):
-        Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="kitchen")
+        Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="kitchen")
     args = ["segment", str(scenes[0]), "--checkpoint", str(tmp_path / "run" / MODEL_FILE),
             "--size", "64x48", "--out", str(tmp_path / "labels")]  # fmt: skip
     assert main([*args, "--bn-domain", "kitchen"]) == 2

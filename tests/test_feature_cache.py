@@ -17,7 +17,7 @@ from mapsam.io import read_json, write_json
 from mapsam.segmentation.config import HeadStageConfig, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import scene_frames
 from mapsam.segmentation.feature_cache import build_feature_cache, evaluate_cached
-from mapsam.segmentation.inference import Segmenter, evaluate
+from mapsam.segmentation.inference import Labeler, evaluate
 from mapsam.segmentation.model import build_model, to_input
 from mapsam.segmentation.train import lr_factor, stage_path, train_source
 
@@ -64,7 +64,7 @@ def test_cache_holds_the_encoder_output_of_each_frame_and_its_flip(tmp_path, sam
     assert not calls and (tmp_path / "features.npy").stat().st_mtime_ns == stamp
     assert np.array_equal(again.features, cache.features)
     # Head on cached features = the whole network on the images, in eval mode.
-    whole = evaluate(Segmenter(model, "cpu"), samples).matrix
+    whole = evaluate(Labeler(model, "cpu"), samples).matrix
     cached = evaluate_cached(model, cache).matrix
     assert np.abs(whole - cached).sum() <= 0.002 * whole.sum()
 

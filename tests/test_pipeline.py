@@ -85,7 +85,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, clean_run, monkeypa
     def fail(*args, **kwargs):
         raise AssertionError("recomputed a cached stage")
 
-    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", fail)
+    monkeypatch.setattr("mapsam.segmentation.inference.Labeler.predict", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.integrate", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.render", fail)
     monkeypatch.setattr("mapsam.refinement.refine_image", fail)
@@ -94,7 +94,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, clean_run, monkeypa
 
     # a new strategy recomputes only the refinement
     monkeypatch.undo()
-    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", fail)
+    monkeypatch.setattr("mapsam.segmentation.inference.Labeler.predict", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.render", fail)
     grid = run_pipeline([scene], run, config(ckpt, strategy="grid"))
     assert out.refined(0.1, RefineConfig(strategy="grid"), SIZE).is_dir() and refined.is_dir()
@@ -166,7 +166,7 @@ def test_labels_from_an_earlier_segment_replace_the_network(
     def fail(*args, **kwargs):
         raise AssertionError("the network ran")
 
-    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.from_checkpoint", fail)
+    monkeypatch.setattr("mapsam.segmentation.inference.load_labeler", fail)
     cfg = config(None)
     cfg.network.labels_from = labels
     reused = run_pipeline([scene], tmp_path / "run", cfg)["scenes"][scene.name]
@@ -261,7 +261,7 @@ def test_a_changed_scene_recomputes_the_stages_that_read_it(tiny_inputs, tmp_pat
     first = keys()
     depth = copy / "depth" / "0.png"  # a fixed depth image: the map and what follows it
     write_image(depth, read_single_channel(depth, (np.uint16,), "depth") // 2)
-    monkeypatch.setattr("mapsam.segmentation.inference.Segmenter.predict", None)
+    monkeypatch.setattr("mapsam.segmentation.inference.Labeler.predict", None)
     run_pipeline([copy], run, cfg)
     monkeypatch.undo()
     second = keys()
@@ -287,3 +287,42 @@ def test_labels_from_a_run_are_found_by_scene_id_not_folder_name(tiny_inputs, cl
     write_tiny_scene(other_room, n=10, size=SIZE)
     with pytest.raises(InputError, match=r"no outputs of scene .* holds another scene \(id"):
         labels_from_run(run, Scene(other_room, size=SIZE), "refined")
+
+
+def test_stage_commands_write_the_bytes_of_the_run_stages(tiny_inputs, clean_run, tmp_path):
+    """`mapsam segment | map | render | refine` run the stages of `mapsam run`: same files."""
+    scene, ckpt = tiny_inputs
+    run, _ = clean_run
+    out = SceneRun(run, scene.name)
+    sel = json.loads(out.selection.read_text())
+    every, rendered = sel["frames"], sel["frames"][::3]
+    labels, smap, pseudo, refined = (tmp_path / n for n in ("labels", "map.npz", "pseudo", "ref"))
+    common = ["--size", "80x60", "--device", "cpu"]
+    assert (
+        main(["segment", str(scene), "--checkpoint", str(ckpt), "--out", str(labels), *common]) == 0
+    )
+    assert main(["map", str(scene), "--labels", str(labels), "--voxel", "0.1", "--out", str(smap),
+                 *common]) == 0  # fmt: skip
+    assert main(["render", str(smap), str(scene), "--out", str(pseudo), "--every", "3", "--depth",
+                 *common]) == 0  # fmt: skip
+    assert main(["refine", str(scene), "--pseudo", str(pseudo), "--out", str(refined)]) == 0
+
+    def same_files(ours, theirs, ids, parts):
+        for i in ids:
+            for part in parts:
+                name = f"{part}/{i}.png" if part else f"{i}.png"
+                assert (ours / name).read_bytes() == (theirs / name).read_bytes(), name
+
+    same_files(labels, out.deeplab, every, ("", "confidence"))
+    same_files(pseudo, out.pseudo(0.1), rendered, ("", "confidence", "depth"))
+    same_files(refined, out.refined(0.1, RefineConfig(), SIZE), rendered, ("",))
+    assert smap.with_suffix(".ply").read_bytes() == (out.map(0.1) / "mesh.ply").read_bytes()
+    with np.load(smap) as ours, np.load(out.map(0.1) / "map.npz") as theirs:
+        assert ours.files == theirs.files
+        for name in ours.files:
+            if name != "meta":  # the command's record counts skipped poses too
+                np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
+    for i in rendered:
+        ours, theirs = (json.loads((d / "records" / f"{i}.json").read_text()) for d in
+                        (refined, out.refined(0.1, RefineConfig(), SIZE)))  # fmt: skip
+        assert {**ours, "ms": None} == {**theirs, "ms": None}

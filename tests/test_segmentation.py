@@ -18,7 +18,7 @@ from mapsam.errors import InputError
 from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 from mapsam.segmentation.config import AugmentConfig, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import SegmentationDataset, augment, scene_frames
-from mapsam.segmentation.inference import Segmenter
+from mapsam.segmentation.inference import Labeler
 from mapsam.segmentation.model import build_model
 from mapsam.segmentation.train import class_weights, fit, train_source
 
@@ -191,18 +191,18 @@ def test_pickled_objects_need_trust(tmp_path, lite):
 
 def test_predict_is_batched_and_consistent(scene, lite):
     rgb = np.stack([scene.read_rgb(i) for i in scene.frame_ids[:3]])
-    seg = Segmenter(lite, "cpu", batch_size=2)
+    seg = Labeler(lite, "cpu", batch_size=2)
     pred = seg.predict(rgb)
     assert pred.probs.shape == (3, 40, 48, 64) and pred.labels.shape == (3, 48, 64)
     assert pred.labels.dtype == np.uint8
     assert torch.allclose(pred.probs.sum(1), torch.ones(3, 48, 64), atol=1e-5)
     assert np.array_equal(pred.labels, pred.probs.argmax(1).numpy() + 1)
-    one = Segmenter(lite, "cpu", batch_size=1).predict(rgb[1])
+    one = Labeler(lite, "cpu", batch_size=1).predict(rgb[1])
     assert torch.allclose(one.probs[0], pred.probs[1], atol=1e-5)
     assert pred.probs_hwc(0).shape == (48, 64, 40)
     assert np.allclose(pred.confidence, pred.probs.amax(1).numpy())
     with pytest.raises(InputError, match="CUDA"):
-        Segmenter(lite, "cpu", fp16=True)
+        Labeler(lite, "cpu", fp16=True)
 
 
 # -- data ---------------------------------------------------------------------------------------
@@ -407,12 +407,16 @@ def test_bench_reports_each_backbone():
     assert fig["inference_frames_per_second"] > 0 and fig["train_step_seconds"] > 0
 
 
-def test_segment_scene_without_usable_gt_still_writes_labels(tmp_path, lite):
+def test_segment_without_usable_gt_still_writes_labels(tmp_path, lite, capsys):
     from mapsam.io import write_json
-    from mapsam.segmentation.inference import segment_scene
 
     root = write_coloured_scene(tmp_path / "raw", frames=2)
     write_json(root / "mapsam.json", {"label_space": "scannet"})  # raw ids, no mapping given
-    summary = segment_scene(Segmenter(lite, "cpu"), Scene(root, size=SIZE), tmp_path / "out")
+    save_checkpoint(tmp_path / "lite.pt", lite, "efficientnet_lite0")
+    args = ["segment", str(root), "--checkpoint", str(tmp_path / "lite.pt"), "--size", "64x48",
+            "--device", "cpu", "--out", str(tmp_path / "out"), "--json"]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
     assert summary["evaluation"] is None and "label-map" in summary["not_scored"]
+    assert summary["batch_size"] == 8  # NetworkConfig's, as in `mapsam run`
     assert (tmp_path / "out" / "1.png").is_file()

@@ -155,18 +155,25 @@ def _stack_like(x: Any) -> Any:
     return sys.modules["torch"].stack if _is_tensor(x) else np.stack
 
 
+def pixel_rays(K: Array, size: Size, like: Array) -> Array:
+    """Ray direction (..., H, W, 3) through every pixel centre in the camera frame, with z = 1
+    (so a point at depth d along the ray is ``d * ray``); the kind and dtype of ``like``."""
+    w, h = size
+    u, v = pixel_grid(w, h, like)
+    K = K[..., None, None, :, :]
+    x = (u - K[..., 0, 2]) / K[..., 0, 0]
+    y = (v - K[..., 1, 2]) / K[..., 1, 1]
+    ones = sys.modules["torch"].ones_like(x) if _is_tensor(x) else np.ones_like(x)
+    return _stack_like(like)([x, y, ones], -1)
+
+
 def backproject(depth: Array, K: Array, pose: Array | None = None) -> Array:
     """Depth (..., H, W) -> 3-D points (..., H, W, 3) in the camera frame, or world if ``pose``.
 
     Pixels with depth 0 give the camera centre; mask them with ``depth > 0``.
     """
     h, w = depth.shape[-2:]
-    u, v = pixel_grid(w, h, depth)
-    K = K[..., None, None, :, :]
-    x = (u - K[..., 0, 2]) / K[..., 0, 0] * depth
-    y = (v - K[..., 1, 2]) / K[..., 1, 1] * depth
-    stack = _stack_like(depth)
-    points = stack([x, y, depth], -1)
+    points = pixel_rays(K, (w, h), depth) * depth[..., None]
     if pose is None:
         return points
     flat = points.reshape(*points.shape[:-3], h * w, 3)

@@ -21,9 +21,16 @@ from mapsam.camera import format_size, parse_size
 C = TypeVar("C")
 
 
-def option(default: Any, help: str, choices: tuple | None = None, **kw: Any) -> Any:
-    """A dataclass field with CLI help (and optional choices)."""
-    meta = {"help": help, "choices": choices}
+def option(
+    default: Any,
+    help: str,
+    choices: tuple | None = None,
+    aliases: tuple[str, ...] = (),
+    **kw: Any,
+) -> Any:
+    """A dataclass field with CLI help (and optional choices and other spellings of its flag,
+    e.g. ``aliases=("--voxel",)``, so that every command accepts the same words)."""
+    meta = {"help": help, "choices": choices, "aliases": aliases}
     if isinstance(default, list | dict):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta, **kw)
@@ -75,7 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
         if f.name in seen:
             continue
         seen.add(f.name)
-        flag = "--" + f.name.replace("_", "-")
+        flags = ("--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ()))
         inner, optional = _unwrap_optional(tp)
         shown = format_size(default) if inner == tuple[int, int] and default else default
         help_text = f"{f.metadata.get('help', '')} (default: {shown})"
@@ -84,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
             choices = typing.get_args(inner)
         if inner is bool:
             group.add_argument(
-                flag,
+                *flags,
                 dest=f.name,
                 action=argparse.BooleanOptionalAction,
                 default=default,
@@ -93,7 +100,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
         elif typing.get_origin(inner) is list:
             elem = typing.get_args(inner)[0]
             group.add_argument(
-                flag,
+                *flags,
                 dest=f.name,
                 type=_parser_for(elem),
                 nargs="*",
@@ -103,7 +110,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
         else:
             parse = _parser_for(inner)
             group.add_argument(
-                flag,
+                *flags,
                 dest=f.name,
                 type=_or_none(parse) if optional and not choices else parse,
                 default=default,

@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from mapsam import labels as nyu40
@@ -28,9 +27,9 @@ from mapsam.data.frame import Frame
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.mapping import MapConfig, SemanticMap
 from mapsam.refinement import RefineConfig, refine_image
-from mapsam.segmentation.dataset import IGNORE_INDEX, training_pair
-from mapsam.segmentation.inference import Segmenter
-from mapsam.segmentation.train import class_weights, train_mode
+from mapsam.segmentation.dataset import training_pair
+from mapsam.segmentation.inference import Labeler
+from mapsam.segmentation.train import class_weights, make_optimizer, train_mode, train_step
 
 
 @dataclass
@@ -70,16 +69,15 @@ class OnlineStatus:
 
 
 class Trainer:
-    """Owns the training copy of the network and its optimizer across rounds."""
+    """Owns the training copy of the network and its optimizer across rounds; each step is
+    ``fit``'s (:func:`mapsam.segmentation.train.train_step`). The learning rate stays at
+    ``lr``: a stream has no known length for a schedule to decay over."""
 
     def __init__(self, model: nn.Module, cfg: OnlineConfig, device: torch.device) -> None:
         self.model = copy.deepcopy(model).to(device)
         self.cfg = cfg
         self.device = device
-        t = cfg.train
-        self.optimizer = torch.optim.Adam(
-            self.model.parameters(), t.lr, weight_decay=t.weight_decay
-        )
+        self.optimizer = make_optimizer(self.model, cfg.train)
         self.rounds = 0
 
     def run_round(self, samples: list[tuple[np.ndarray, np.ndarray]]) -> tuple[dict, float]:
@@ -96,20 +94,18 @@ class Trainer:
         train_mode(self.model, cfg.train)
         losses = []
         batch = max(2, min(cfg.train.batch_size, len(samples)))
+
+        def forward(x: torch.Tensor) -> torch.Tensor:
+            return self.model(x)["out"]
+
         for _ in range(cfg.round_steps):
             picks = rng.choice(len(samples), batch, replace=len(samples) < batch)
             pairs = [training_pair(*samples[int(i)], cfg.augment, rng) for i in picks]
             x = torch.stack([p[0] for p in pairs]).to(self.device)
             y = torch.stack([p[1] for p in pairs]).to(self.device)
-            if not (y != IGNORE_INDEX).any():
-                continue
-            loss = F.cross_entropy(
-                self.model(x)["out"], y, weight=weights, ignore_index=IGNORE_INDEX
-            )
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.optimizer.step()
-            losses.append(loss.item())
+            loss = train_step(forward, self.optimizer, x, y, weights)
+            if loss is not None:
+                losses.append(loss)
         state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         return state, float(np.mean(losses)) if losses else float("nan")
 
@@ -128,7 +124,7 @@ class OnlineLoop:
     ) -> None:
         self.cfg = (cfg or OnlineConfig()).validate()
         self.device = torch.device(device)
-        self.segmenter = Segmenter(model, self.device, batch_size=1)
+        self.labeler = Labeler(model, self.device, batch_size=1)
         self.sam = sam
         self.refine_cfg = refine_cfg or RefineConfig()
         self.map = SemanticMap(map_cfg, self.device)
@@ -147,7 +143,7 @@ class OnlineLoop:
     @property
     def model(self) -> nn.Module:
         """The live model (what labels incoming frames)."""
-        return self.segmenter.model
+        return self.labeler.model
 
     @property
     def training(self) -> bool:
@@ -161,7 +157,7 @@ class OnlineLoop:
         st.frames_in += 1
         if self.training:
             st.frames_while_training += 1
-        pred = self.segmenter.predict(frame.rgb)
+        pred = self.labeler.predict(frame.rgb)
         labels, confidence = pred.labels[0], pred.confidence[0]
         if frame.has_gt and (st.scored_frames == 0 or n % cfg.eval_every == 0):
             self._confusion.update(labels, frame.gt)

@@ -52,7 +52,7 @@ from mapsam.segmentation.dataset import (
     read_labels,
     scene_frames,
 )
-from mapsam.segmentation.inference import Segmenter, evaluate
+from mapsam.segmentation.inference import Labeler, evaluate
 from mapsam.segmentation.train import fit
 
 ADAPT_KIND = "adapt"
@@ -104,7 +104,7 @@ def score(
     if not samples:
         return None
     with using_bn(model, bn):
-        return 100 * evaluate(Segmenter(model, device, batch_size=4), samples).miou
+        return 100 * evaluate(Labeler(model, device, batch_size=4), samples).miou
 
 
 def score_labels(samples: Sequence[LabelledFrame]) -> float | None:
@@ -141,8 +141,8 @@ class SceneLabeller:
 
         if self._sam is None:
             self._sam = build_segmenter(self.run_cfg.sam)
-        segmenter = Segmenter(model, self.device, batch_size=self.run_cfg.network.batch_size)
-        models = Models(segmenter, self._sam, file_sha256(weights))
+        labeler = Labeler(model, self.device, batch_size=self.run_cfg.network.batch_size)
+        models = Models(labeler, self._sam, file_sha256(weights))
         metrics = run_scene(scene_dir, self.root, self.run_cfg, models)
         return self.root / metrics["dirs"][self.labels]
 

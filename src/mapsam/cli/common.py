@@ -7,22 +7,44 @@ import json
 import math
 from typing import Any
 
-from mapsam.camera import parse_size
-
 
 def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
-    """How to read a scene: working size, ScanNet label mapping, depth registration."""
+    """How to read a scene (:class:`~mapsam.data.scene_config.SceneConfig`): working size and
+    ScanNet label mapping."""
+    from mapsam.config import add_arguments
+    from mapsam.data.scene_config import SceneConfig
+
+    add_arguments(parser, SceneConfig)
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def add_every_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    """``--every K``: the command's stage takes every k-th tracked frame."""
     parser.add_argument(
-        "--size",
-        type=parse_size,
-        default=(320, 240),
-        help="working resolution WIDTHxHEIGHT every image is brought to (default: 320x240)",
+        "--every", type=positive_int, default=1, help=f"{what} every k-th frame (default: 1)"
     )
+
+
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--label-map",
-        default=None,
-        help="ScanNet's scannetv2-labels.combined.tsv, for scenes whose GT holds raw ScanNet ids",
+        "--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)"
     )
+
+
+def open_scene(path: str, args: argparse.Namespace):
+    """The scene at ``path``, read as the scene flags say."""
+    from mapsam.config import from_args
+    from mapsam.data.scannet import Scene
+    from mapsam.data.scene_config import SceneConfig
+
+    cfg = from_args(SceneConfig, args)
+    return Scene(path, size=cfg.size, label_map=cfg.label_map)
 
 
 def print_json(obj: Any) -> None:

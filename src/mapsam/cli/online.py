@@ -16,7 +16,7 @@ HELP = "stream a scene folder or ROS bag: segment, map, refine keyframes, train 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.adaptation.config import OnlineRunConfig
-    from mapsam.camera import parse_size
+    from mapsam.cli.common import add_scene_arguments
     from mapsam.config import add_arguments
     from mapsam.data.rosbag.options import BagSync, BagTopics
 
@@ -27,9 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
     p.add_argument("--checkpoint", required=True, help="the model to start from")
     p.add_argument("--out", required=True, help="folder for model.pt, map and online.json")
-    p.add_argument(
-        "--size", type=parse_size, default=(320, 240), help="working resolution (default 320x240)"
-    )
+    add_scene_arguments(p)
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument(
         "--bn-domain",
@@ -37,21 +35,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="batch-norm statistics of an adapted checkpoint to start from: auto (the scene's "
         "domain when the checkpoint holds it, else the source's), source, or a domain name",
     )
-    add_arguments(p, OnlineRunConfig, skip=("epochs", "workers"))
+    # a stream has no epochs and no known length for a learning-rate schedule
+    skip = ("epochs", "workers", "poly_power", "warmup_steps")
+    add_arguments(p, OnlineRunConfig, skip=skip)
     add_arguments(p, BagTopics)
     add_arguments(p, BagSync)
     p.set_defaults(run=run)
 
 
-def open_source(path: str, size, args: argparse.Namespace):
+def open_source(path: str, args: argparse.Namespace):
     """A Scene when ``path`` is a scene folder, else a BagSource (frames, one at a time)."""
+    from mapsam.cli.common import open_scene
     from mapsam.config import from_args
     from mapsam.data.rosbag import BagSource, BagSync, BagTopics
-    from mapsam.data.scannet import COLOR_DIR, Scene
+    from mapsam.data.scannet import COLOR_DIR
 
     if (Path(path) / COLOR_DIR).is_dir():
-        return Scene(path, size=size)
-    return BagSource(path, from_args(BagTopics, args), size, from_args(BagSync, args))
+        return open_scene(path, args)
+    return BagSource(path, from_args(BagTopics, args), args.size, from_args(BagSync, args))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
 
     run_cfg = from_args(OnlineRunConfig, args)
     cfg = run_cfg.online
-    source = open_source(args.source, args.size, args)
+    source = open_source(args.source, args)
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(args.checkpoint, device=device)

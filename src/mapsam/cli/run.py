@@ -16,13 +16,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scenes", nargs="+", help="scene folders (ScanNet layout)")
     p.add_argument("--out", required=True, help="run folder (re-runs reuse and resume it)")
     add_arguments(p, RunConfig)
-    p.add_argument(
-        "--voxel",
-        dest="voxel_size",
-        type=float,
-        default=argparse.SUPPRESS,
-        help="short for --voxel-size",
-    )
     p.set_defaults(run=run)
 
 

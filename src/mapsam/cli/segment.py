@@ -1,83 +1,92 @@
-"""``mapsam segment SCENE --checkpoint CKPT --out DIR``: DeepLabV3 labels for a scene's frames."""
+"""``mapsam segment SCENE --checkpoint CKPT --out DIR``: DeepLabV3 labels for a scene's frames.
+
+The segment stage of ``mapsam run`` on its own: DIR becomes a label folder
+(:mod:`mapsam.data.label_folder`) plus ``segment.json`` (run record, with the mIoU against GT
+over every frame given where the scene has GT). Flags and defaults are NetworkConfig's.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from mapsam.cli.common import add_scene_arguments, print_json
-
-
-def add_checkpoint_arguments(parser: argparse.ArgumentParser) -> None:
-    """How to load a DeepLabV3 checkpoint (shared by the commands that take one)."""
-    parser.add_argument(
-        "--checkpoint", required=True, help="mapsam, torchvision or Lightning checkpoint"
-    )
-    parser.add_argument(
-        "--backbone",
-        default=None,
-        help="backbone of a plain state dict whose keys do not tell it (default: inferred)",
-    )
-    parser.add_argument(
-        "--bn-domain",
-        default="auto",
-        help="batch-norm statistics of an adapted checkpoint: auto (the scene's domain when "
-        "the checkpoint holds it, else the source's), source, or a domain name (default: auto)",
-    )
-    parser.add_argument(
-        "--trust-checkpoint",
-        action="store_true",
-        help="allow checkpoints that hold pickled Python objects (only for files you trust)",
-    )
-
+from mapsam.cli.common import add_every_argument, add_scene_arguments, print_json
 
 HELP = "label a scene's frames with DeepLabV3 (PNGs + confidence)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.config import add_arguments
+    from mapsam.segmentation.config import NetworkConfig
+
     p = sub.add_parser("segment", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
-    add_checkpoint_arguments(p)
     p.add_argument("--out", required=True, help="output folder for <frame_id>.png labels")
-    add_scene_arguments(p)
-    p.add_argument("--every", type=int, default=1, help="take every k-th frame (default: 1)")
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)")
-    p.add_argument("--fp16", action="store_true", help="half-precision inference (CUDA only)")
-    p.add_argument(
-        "--batch-size", type=int, default=4, help="frames per forward (default: 4; more on a GPU)"
-    )
+    add_every_argument(p, "take")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    add_scene_arguments(p)
+    add_arguments(p, NetworkConfig, skip=("labels_from",))
     p.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from mapsam.camera import format_size
-    from mapsam.data.scannet import Scene
-    from mapsam.data.selection import require_frames, select_frames
-    from mapsam.output_folder import owned_folder
-    from mapsam.segmentation.checkpoint import load_checkpoint
-    from mapsam.segmentation.inference import Segmenter, segment_scene
+def score(scene, frames: list[int], folder) -> dict:
+    """mIoU of the labels in ``folder`` against GT over the frames that have it; raw ScanNet GT
+    without its id mapping is not an error here (the labels are still written)."""
+    from mapsam.errors import InputError
+    from mapsam.pipeline import stages
 
-    scene = Scene(args.scene, size=args.size, label_map=args.label_map)
-    ckpt = load_checkpoint(args.checkpoint, backbone=args.backbone, trusted=args.trust_checkpoint)
-    segmenter = Segmenter(
-        ckpt.model, args.device, args.fp16, args.batch_size, ckpt.bn_domains, args.bn_domain
-    )
+    with_gt = [i for i in frames if scene.gt_path(i).exists()]
+    if not with_gt:
+        return {"scored_frames": 0, "evaluation": None}
+    try:
+        result = stages.evaluate(scene, with_gt, {"deeplab": folder})["deeplab"]
+    except InputError as e:
+        return {"scored_frames": 0, "evaluation": None, "not_scored": str(e)}
+    return {"scored_frames": len(with_gt), "evaluation": result if result["pixels"] else None}
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mapsam.camera import format_size
+    from mapsam.cli.common import open_scene
+    from mapsam.config import from_args
+    from mapsam.data.selection import require_frames, select_frames
+    from mapsam.io import write_json
+    from mapsam.output_folder import owned_folder
+    from mapsam.pipeline import stages
+    from mapsam.pipeline.reused_labels import SEGMENT_RECORD
+    from mapsam.pipeline.stage_dir import Tally
+    from mapsam.segmentation.config import NetworkConfig
+    from mapsam.segmentation.inference import load_labeler
+
+    scene = open_scene(args.scene, args)
+    labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
     frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
-    record = {
-        "checkpoint": str(ckpt.path),
-        "backbone": ckpt.backbone,
-        "working_size": format_size(scene.working_size),
-        "every": args.every,
-        "bn_domain": segmenter.domain_for(scene),
-    }
-    with owned_folder(args.out, "segment"):
-        summary = segment_scene(segmenter, scene, args.out, frames, record=record)
+    out = Path(args.out)
+    with owned_folder(out, "segment"):
+        seconds = stages.segment(scene, frames, out, labeler, Tally())["seconds"]
+        summary = {
+            "checkpoint": str(ckpt.path),
+            "backbone": ckpt.backbone,
+            "working_size": format_size(scene.working_size),
+            "every": args.every,
+            "bn_domain": labeler.domain_for(scene),
+            "scene": str(scene.root),
+            "frames": len(frames),
+            "seconds": seconds,
+            "frames_per_second": len(frames) / seconds if seconds > 0 else None,
+            "device": str(labeler.device),
+            "fp16": labeler.fp16,
+            "batch_size": labeler.batch_size,
+            **score(scene, frames, out),
+        }
+        write_json(out / SEGMENT_RECORD, summary)
     if args.json:
         print_json(summary)
         return 0
     miou = summary["evaluation"]["miou"] if summary["evaluation"] else None
     print(
-        f"{summary['frames']} frames -> {args.out} ({summary['frames_per_second']:.1f} frames/s"
+        f"{summary['frames']} frames -> {out} ({summary['frames_per_second'] or 0:.1f} frames/s"
         f" on {summary['device']})" + (f"; mIoU vs GT {miou:.1f}" if miou is not None else "")
     )
     return 0

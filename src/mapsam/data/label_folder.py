@@ -3,8 +3,8 @@
 ``<dir>/<frame_id>.png`` holds uint8 NYU40 ids, ``<dir>/confidence/<frame_id>.png`` each
 label's confidence as uint8 (probability x 255) and, for rendered pseudo-labels,
 ``<dir>/depth/<frame_id>.png`` the rendered depth (uint16 mm, as the ScanNet layout).
-``mapsam segment``, ``render`` and ``refine`` write such folders; ``mapsam map``, ``refine``
-and the pipeline read them.
+The stages of :mod:`mapsam.pipeline.stages` write and read such folders, in ``mapsam run`` and
+in the ``segment``, ``map``, ``render`` and ``refine`` commands alike.
 """
 
 from __future__ import annotations
@@ -51,7 +51,11 @@ def write_depth(folder: Path, frame_id: int, depth: np.ndarray) -> None:
 
 
 def read_labels(folder: Path, frame_id: int) -> np.ndarray:
-    path = label_path(folder, frame_id)
+    return read_label_image(label_path(folder, frame_id))
+
+
+def read_label_image(path: Path) -> np.ndarray:
+    """One label image of a label folder (uint8 NYU40 ids), checked."""
     raw = read_single_channel(path, (np.uint8,), "label image (uint8 NYU40 ids)")
     return nyu40.check_label_image(raw, str(path))
 
@@ -59,8 +63,11 @@ def read_labels(folder: Path, frame_id: int) -> np.ndarray:
 def read_confidence(folder: Path, frame_id: int) -> np.ndarray | None:
     """Confidence in [0, 1] as float32, or None when the folder has none for this frame."""
     path = confidence_path(folder, frame_id)
-    if not path.exists():
-        return None
+    return read_confidence_image(path) if path.exists() else None
+
+
+def read_confidence_image(path: Path) -> np.ndarray:
+    """A confidence image (uint8 or uint16, full scale = 1) as float32 in [0, 1]."""
     raw = read_single_channel(path, (np.uint8, np.uint16), "confidence image")
     return raw.astype(np.float32) / np.iinfo(raw.dtype).max
 

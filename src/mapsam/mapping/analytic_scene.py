@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapsam import labels as nyu40
-from mapsam.camera import Size
+from mapsam.camera import Size, pixel_rays
 from mapsam.data.frame import Frame
 
 
@@ -76,8 +76,7 @@ class AnalyticRoom:
     def render(self, K: np.ndarray, pose: np.ndarray, size: Size) -> tuple[np.ndarray, np.ndarray]:
         """Exact depth (float32 metres along the optical axis) and NYU40 labels of a camera."""
         w, h = size
-        v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-        cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+        cam = pixel_rays(np.asarray(K, np.float64), size, np.zeros(0))
         dirs = cam.reshape(-1, 3) @ pose[:3, :3].T  # z-component 1 in the camera: t = depth
         t, label = self.trace(pose[:3, 3], dirs)
         return t.reshape(h, w).astype(np.float32), label.reshape(h, w)

@@ -104,20 +104,17 @@ class BlockGrid:
         if self.count:
             b = self.coords[: self.count] - torch.tensor(new_origin, device=self.device)
             index[b[:, 0], b[:, 1], b[:, 2]] = torch.arange(self.count, device=self.device)
-        self.index = index.reshape(-1)
-        self._origin_list, self._dims_list = new_origin, new_dims
-        self.origin = torch.tensor(new_origin, dtype=torch.int64, device=self.device)
-        self.dims = torch.tensor(new_dims, dtype=torch.int64, device=self.device)
-        self.strides = torch.tensor(
-            [new_dims[1] * new_dims[2], new_dims[2], 1], dtype=torch.int64, device=self.device
-        )
-        self._stamp = torch.zeros(cells, dtype=torch.int32, device=self.device)
-        self._fine_stamp = torch.zeros(8 * cells, dtype=torch.int32, device=self.device)
+        self._set_box(new_origin, new_dims, index.reshape(-1))
 
     def _shrink_to(self, origin: list[int], dims: list[int]) -> None:
         """Make the (still empty) index exactly ``origin`` / ``dims``."""
         cells = dims[0] * dims[1] * dims[2]
-        self.index = torch.full((cells,), -1, dtype=torch.int64, device=self.device)
+        self._set_box(origin, dims, torch.full((cells,), -1, dtype=torch.int64, device=self.device))
+
+    def _set_box(self, origin: list[int], dims: list[int], index: torch.Tensor) -> None:
+        """Adopt the flat ``index`` of ``dims`` cells from ``origin`` and what derives from it."""
+        cells = index.numel()
+        self.index = index
         self._origin_list, self._dims_list = list(origin), list(dims)
         self.origin = torch.tensor(origin, dtype=torch.int64, device=self.device)
         self.dims = torch.tensor(dims, dtype=torch.int64, device=self.device)
@@ -168,15 +165,6 @@ class BlockGrid:
         rest = cells - x * sx
         y = torch.div(rest, sy, rounding_mode="floor")
         return torch.stack([x, y, rest - y * sy], -1) + self.origin
-
-    def allocate_blocks(self, blocks: torch.Tensor) -> torch.Tensor:
-        """Slots of block coordinates (N, 3), allocating those not present (duplicates fine)."""
-        if blocks.numel() == 0:
-            return torch.zeros(0, dtype=torch.int64, device=self.device)
-        self.ensure_box(blocks.min(0).values.tolist(), blocks.max(0).values.tolist())
-        cells = self.unique_cells(self.cells_of(blocks))
-        self.slots_of_cells(cells, allocate=True)
-        return self.index[self.cells_of(blocks)]
 
     def restore(
         self, coords: torch.Tensor, data: dict[str, torch.Tensor], box: tuple[list[int], list[int]]

@@ -15,7 +15,9 @@ from mapsam.errors import InputError
 class MapConfig:
     """What a map stores and how a frame updates it; saved inside every map file."""
 
-    voxel_size: float = option(0.05, "voxel edge length in metres (thesis: 0.03 or 0.05)")
+    voxel_size: float = option(
+        0.05, "voxel edge length in metres (thesis: 0.03 or 0.05)", aliases=("--voxel",)
+    )
     block_resolution: int = option(8, "voxels per block edge (a power of two)")
     truncation_voxels: float = option(4.0, "TSDF truncation distance in voxels (Voxblox: 4)")
     weighting: Literal["inverse_square", "constant"] = option(

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mapsam.camera import pixel_rays
 from mapsam.mapping.blocks import BlockGrid
 from mapsam.mapping.chunks import chunk_length, chunks
 from mapsam.mapping.config import MapConfig
@@ -72,13 +73,8 @@ class RenderResult:
 
 def camera_rays(K: np.ndarray, size: tuple[int, int], device: torch.device) -> torch.Tensor:
     """(H*W, 3) float32 ray directions in the camera frame with z = 1 (so t is depth)."""
-    w, h = size
-    v, u = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
-    )
-    x = (u - K[0, 2]) / K[0, 0]
-    y = (v - K[1, 2]) / K[1, 1]
-    return torch.stack([x, y, torch.ones_like(x)], -1).reshape(-1, 3).float().to(device)
+    K64 = torch.as_tensor(K, dtype=torch.float64)
+    return pixel_rays(K64, size, K64).reshape(-1, 3).float().to(device)
 
 
 def _scalar(value: float, device: torch.device) -> torch.Tensor:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from mapsam.camera import Size, format_size
 from mapsam.config import to_dict
-from mapsam.refinement.config import RefineConfig, preset_string
+from mapsam.refinement.config import RefineConfig, StrategyOptions, preset_string
 
 RUN_KIND = "run"
 """The kind of folder ``mapsam run`` and ``mapsam experiment`` own (see mapsam.output_folder)."""
@@ -36,15 +36,18 @@ def voxel_tag(voxel_size: float) -> str:
     return f"{mm / 10:g}cm" if mm % 10 == 0 else f"{mm:g}mm"
 
 
-def refined_tag(voxel_size: float, cfg: RefineConfig, sam_size: Size) -> str:
-    """Names the strategy, its thesis options, SAM's input size and any non-default switch."""
+def refined_tag(
+    voxel_size: float, cfg: RefineConfig, sam_size: Size, options: StrategyOptions | None = None
+) -> str:
+    """Names the strategy, its thesis options (``cfg.options()`` unless given), SAM's input
+    size and any non-default switch."""
     default = to_dict(RefineConfig())
     named = {"strategy", "preset", "sam_size"}
     extras = [f"{k}={v}" for k, v in to_dict(cfg).items() if k not in named and v != default[k]]
     parts = [
         voxel_tag(voxel_size),
         cfg.strategy,
-        preset_string(cfg.options()),
+        preset_string(options or cfg.options()),
         format_size(sam_size),
     ]
     return "_".join(["refined", *parts, *extras])
@@ -70,8 +73,14 @@ class SceneRun:
     def pseudo(self, voxel_size: float) -> Path:
         return self.root / f"pseudo_{voxel_tag(voxel_size)}"
 
-    def refined(self, voxel_size: float, cfg: RefineConfig, sam_size: Size) -> Path:
-        return self.root / refined_tag(voxel_size, cfg, sam_size)
+    def refined(
+        self,
+        voxel_size: float,
+        cfg: RefineConfig,
+        sam_size: Size,
+        options: StrategyOptions | None = None,
+    ) -> Path:
+        return self.root / refined_tag(voxel_size, cfg, sam_size, options)
 
     @property
     def metrics(self) -> Path:

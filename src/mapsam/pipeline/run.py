@@ -31,32 +31,23 @@ from mapsam.refinement.config import preset_string
 
 @dataclass
 class Models:
-    """The networks a run needs, loaded once before any work so a bad path fails at once."""
+    """The networks a run needs, loaded once before any work so a bad path fails at once:
+    DeepLab that labels frames (None with ``--labels-from``) and SAM that refines them."""
 
-    segmenter: Any
+    labeler: Any
     sam: Any
     checkpoint_sha256: str | None
 
     @classmethod
     def load(cls, cfg: RunConfig) -> Models:
         from mapsam.refinement.backends import build_segmenter
-        from mapsam.segmentation.inference import Segmenter
+        from mapsam.segmentation.inference import load_labeler
 
         net = cfg.network
         if net.labels_from is not None and net.checkpoint is None:
             return cls(None, build_segmenter(cfg.sam), None)
-        if net.checkpoint is None:
-            raise InputError("no DeepLab checkpoint given (--checkpoint CKPT)")
-        path = Path(net.checkpoint)
-        segmenter = Segmenter.from_checkpoint(
-            path,
-            net.device,
-            net.fp16,
-            net.batch_size,
-            trusted=net.trust_checkpoint,
-            domain=net.bn_domain,
-        )
-        return cls(segmenter, build_segmenter(cfg.sam), file_sha256(path))
+        labeler, ckpt = load_labeler(net)
+        return cls(labeler, build_segmenter(cfg.sam), file_sha256(ckpt.path))
 
 
 def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
@@ -105,11 +96,17 @@ def run_scene(
                 "size": list(scene.working_size),
                 "checkpoint": models.checkpoint_sha256,
                 "fp16": cfg.network.fp16,
-                "bn_domain": models.segmenter.domain_for(scene),
+                "bn_domain": models.labeler.domain_for(scene),
             },
             stages.labelled_files(out.deeplab),
         )
-        timings = {"segment": stages.segment(scene, segment_ids, seg, models.segmenter)}
+        timings = {
+            "segment": stages.cached(
+                seg,
+                segment_ids,
+                lambda todo: stages.segment(scene, todo, seg.path, models.labeler, seg),
+            )
+        }
     voxel = cfg.map.voxel_size
     mapped = StageDir(
         out.map(voxel),
@@ -123,10 +120,19 @@ def run_scene(
     smap_cache: dict[str, Any] = {}
 
     def smap_loader():
+        from mapsam.mapping import SemanticMap
+
         if "map" not in smap_cache:
-            smap_cache["map"], timings["integrate"] = stages.integrate(
-                scene, integrate_ids, seg.path, mapped, cfg.map, device
-            )
+            if mapped.begin():
+                smap = SemanticMap.load(mapped.path / stages.MAP_FILE, device)
+                timings["integrate"] = mapped.summary
+            else:
+                smap = SemanticMap(cfg.map, device)
+                summary = stages.integrate(scene, integrate_ids, seg.path, smap)
+                smap.save(mapped.path / stages.MAP_FILE)
+                smap.to_mesh().write_ply(mapped.path / stages.MESH_FILE)
+                timings["integrate"] = mapped.finish(summary)
+            smap_cache["map"] = smap
         return smap_cache["map"]
 
     if not mapped.complete:
@@ -138,13 +144,19 @@ def run_scene(
         {"map": mapped.key, "render": to_dict(cfg.render)},
         stages.rendered_files(out.pseudo(voxel)),
     )
-    timings["render"] = stages.render(scene, render_ids, smap_loader, pseudo, cfg.render)
+    timings["render"] = stages.cached(
+        pseudo,
+        render_ids,
+        lambda todo: stages.render(
+            scene, todo, pseudo.path, cfg.render, smap_loader() if todo else None, pseudo
+        ),
+    )
 
     rc = cfg.refine
+    options = rc.options()  # the preset, parsed once for every frame and record
     sam_size = tuple(rc.sam_size) if rc.sam_size else scene.working_size
     rgb_scene = scene if sam_size == scene.working_size else Scene(scene_dir, size=None)
-    options = preset_string(rc.options())
-    refined_dir = out.refined(voxel, rc, sam_size)
+    refined_dir = out.refined(voxel, rc, sam_size, options)
     refined = StageDir(
         refined_dir,
         {
@@ -157,8 +169,12 @@ def run_scene(
     )
     labelled = {"deeplab": seg, "pseudo": pseudo, "refined": refined}
     cache = cache if cache is not None else EmbeddingCache()
-    timings["refine"] = stages.refine(
-        scene, rgb_scene, render_ids, pseudo.path, refined, rc, models.sam, cache
+    timings["refine"] = stages.cached(
+        refined,
+        render_ids,
+        lambda todo: stages.refine(
+            rgb_scene, todo, pseudo.path, refined.path, rc, options, models.sam, cache, refined
+        ),
     )
     metrics: dict[str, Any] = {
         "scene": scene.name,
@@ -172,7 +188,7 @@ def run_scene(
         },
         "voxel_size": voxel,
         "strategy": rc.strategy,
-        "options": options,
+        "options": preset_string(options),
         "sam_size": format_size(sam_size),
         "timings": timings,
         "dirs": {name: os.path.relpath(stage.path, run_root) for name, stage in labelled.items()},

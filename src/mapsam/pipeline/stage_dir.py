@@ -18,7 +18,7 @@ import json
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from mapsam.errors import InputError
 from mapsam.io import make_dirs, read_json, write_json
@@ -39,6 +39,57 @@ def params_key(params: dict[str, Any]) -> str:
     """A short stable hash of JSON-ready parameters."""
     text = json.dumps(params, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+class FrameLog(Protocol):
+    """Where a per-frame stage reports its finished frames: a :class:`StageDir` or a
+    :class:`Tally`."""
+
+    def record(
+        self, ids: Iterable[int], seconds: float, totals: dict[str, float] | None = None
+    ) -> None: ...
+
+    def timing(self) -> dict[str, Any]: ...
+
+    @property
+    def totals(self) -> dict[str, float]: ...
+
+
+def frame_timing(frames: int, seconds: float) -> dict[str, Any]:
+    """The timing part of a per-frame stage's summary."""
+    return {
+        "frames_computed": frames,
+        "seconds": seconds,
+        "seconds_per_frame": seconds / frames if frames else None,
+    }
+
+
+def add_totals(into: dict[str, float], totals: dict[str, float] | None) -> None:
+    for k, v in (totals or {}).items():
+        into[k] = into.get(k, 0.0) + v
+
+
+class Tally:
+    """A :class:`FrameLog` in memory, for a one-stage command: this session's frames only."""
+
+    def __init__(self) -> None:
+        self.frames: set[int] = set()
+        self.seconds = 0.0
+        self._totals: dict[str, float] = {}
+
+    def record(
+        self, ids: Iterable[int], seconds: float, totals: dict[str, float] | None = None
+    ) -> None:
+        self.frames.update(ids)
+        self.seconds += seconds
+        add_totals(self._totals, totals)
+
+    def timing(self) -> dict[str, Any]:
+        return frame_timing(len(self.frames), self.seconds)
+
+    @property
+    def totals(self) -> dict[str, float]:
+        return dict(self._totals)
 
 
 class StageDir:
@@ -112,19 +163,13 @@ class StageDir:
         self._done.update(ids)
         self._written.update(ids)
         state["seconds"] += seconds
-        for k, v in (totals or {}).items():
-            state["totals"][k] = state["totals"].get(k, 0.0) + v
+        add_totals(state["totals"], totals)
         if time.perf_counter() - self._flushed >= FLUSH_SECONDS:
             self._write()
 
     def timing(self) -> dict[str, Any]:
         """Frames computed under these parameters and their time, over every session."""
-        n, seconds = len(self._done), self._state["seconds"]
-        return {
-            "frames_computed": n,
-            "seconds": seconds,
-            "seconds_per_frame": seconds / n if n else None,
-        }
+        return frame_timing(len(self._done), self._state["seconds"])
 
     @property
     def totals(self) -> dict[str, float]:

@@ -1,9 +1,12 @@
-"""The pipeline's stages on one scene, each a function over a stage folder (cached, resumable).
+"""The pipeline's stages on one scene: the one loop of each over a scene's frames.
 
-Every stage takes the frame ids it must produce, skips those its ``stage.json`` records as done
-(files are written atomically), and records its parameters and timings there, summed over every
-session that worked on it. Per-frame stages key their folder by what determines one frame's
-output, not by the frame list, so a run over more frames adds only the missing ones.
+Each stage takes the scene, the frame ids to produce, its output folder, its settings and its
+model, writes the label-folder format (:mod:`mapsam.data.label_folder`) and returns its record.
+The per-frame stages report every finished frame to a ``log``: in ``mapsam run`` the stage's
+:class:`~mapsam.pipeline.stage_dir.StageDir` (so a run resumes; :func:`cached` skips what is
+done), in the one-stage commands (``mapsam segment``, ``map``, ``render``, ``refine``) a
+:class:`~mapsam.pipeline.stage_dir.Tally`. Either way the record covers the frames the log has
+seen, and the bytes written are the same.
 """
 
 from __future__ import annotations
@@ -11,27 +14,39 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
 
 from mapsam.data.label_folder import (
     confidence_path,
     depth_path,
     label_path,
     read_confidence,
+    read_confidence_image,
     read_labels,
     write_depth,
     write_labels,
 )
 from mapsam.data.scannet import Scene
 from mapsam.evaluation import ConfusionMatrix, EvalConfig
-from mapsam.mapping.config import RenderConfig
-from mapsam.pipeline.stage_dir import StageDir
+from mapsam.pipeline.stage_dir import FrameLog, StageDir
 from mapsam.progress import progress
-from mapsam.segmentation.inference import Segmenter
+
+if TYPE_CHECKING:
+    from mapsam.mapping.config import RenderConfig
+    from mapsam.mapping.semantic_map import SemanticMap
+    from mapsam.refinement.config import RefineConfig, StrategyOptions
+    from mapsam.refinement.embedding_cache import EmbeddingCache
+    from mapsam.refinement.segmenter import PromptableSegmenter
+    from mapsam.segmentation.inference import Labeler
 
 MAP_FILE = "map.npz"
 MESH_FILE = "mesh.ply"
 RECORDS_DIR = "records"
+
+LabelSource = Path | Literal["gt"] | None
+"""What the map fuses: a label folder, the scene's GT, or nothing (geometry only)."""
 
 
 def labelled_files(folder: Path) -> Callable[[int], list[Path]]:
@@ -46,118 +61,152 @@ def rendered_files(folder: Path) -> Callable[[int], list[Path]]:
 
 def refined_files(folder: Path) -> Callable[[int], list[Path]]:
     """The files of one frame of a refine stage: labels and the prompt record."""
-    return lambda i: [label_path(folder, i), Path(folder) / RECORDS_DIR / f"{i}.json"]
+    return lambda i: [label_path(folder, i), record_path(folder, i)]
 
 
-def segment(scene: Scene, ids: list[int], stage: StageDir, segmenter: Segmenter) -> dict:
-    """DeepLab labels and confidence for ``ids``."""
+def record_path(folder: Path, frame_id: int) -> Path:
+    """Every prompt of a refined frame, its mask and what became of it (JSON)."""
+    return Path(folder) / RECORDS_DIR / f"{frame_id}.json"
+
+
+def masks_path(folder: Path, frame_id: int) -> Path:
+    """uint16 image of a refined frame: 1 + the index of the mask that labelled each pixel."""
+    return Path(folder) / RECORDS_DIR / f"{frame_id}_masks.png"
+
+
+def cached(stage: StageDir, ids: list[int], work: Callable[[list[int]], dict]) -> dict:
+    """``work`` on the frames of ``ids`` that ``stage`` lacks, then the stage complete with the
+    summary it returns; a complete stage returns its summary without calling it."""
     stage.begin()
     todo = stage.todo(ids)
     if not todo and stage.complete:
         return stage.summary
+    return stage.finish(work(todo))
+
+
+def segment(scene: Scene, ids: list[int], out: Path, labeler: Labeler, log: FrameLog) -> dict:
+    """DeepLab labels and confidence of ``ids``."""
     tick = time.perf_counter()
-    for batch, pred in segmenter.predict_scene(scene, todo, desc=f"{scene.name}: segment"):
+    for batch, pred in labeler.predict_scene(scene, ids, desc=f"{scene.name}: segment"):
         conf = pred.confidence
         for k, i in enumerate(batch):
-            write_labels(stage.path, i, pred.labels[k], conf[k])
+            write_labels(out, i, pred.labels[k], conf[k])
         now = time.perf_counter()
-        stage.record(batch, now - tick)
+        log.record(batch, now - tick)
         tick = now
-    return stage.finish(stage.timing())
+    return log.timing()
 
 
-def integrate(scene: Scene, ids: list[int], labels_dir: Path, stage: StageDir, map_cfg, device):
-    """Fuse depth and DeepLab labels (with their confidence) into a semantic map; save it."""
-    from mapsam.mapping import SemanticMap
-
-    if stage.begin():
-        return SemanticMap.load(stage.path / MAP_FILE, device), stage.summary
-    smap = SemanticMap(map_cfg, device)
+def integrate(scene: Scene, ids: list[int], labels: LabelSource, smap: SemanticMap) -> dict:
+    """Fuse the depth of ``ids`` and their labels (a folder's with its confidence, or GT) into
+    ``smap``; the caller saves it."""
     start = time.perf_counter()
     for i in progress(ids, f"{scene.name}: integrate"):
+        frame_labels = confidence = None
+        if labels == "gt":
+            frame_labels = scene.read_gt(i)
+        elif labels is not None:
+            frame_labels, confidence = read_labels(labels, i), read_confidence(labels, i)
         smap.integrate(
             scene.read_depth(i),
             scene.K_depth,
             scene.read_pose(i),
-            labels=read_labels(labels_dir, i),
-            confidence=read_confidence(labels_dir, i),
+            labels=frame_labels,
+            confidence=confidence,
         )
     seconds = time.perf_counter() - start
-    smap.save(stage.path / MAP_FILE)
-    smap.to_mesh().write_ply(stage.path / MESH_FILE)
-    summary = {
+    return {
         "frames": len(ids),
         "seconds": seconds,
         "seconds_per_frame": seconds / max(len(ids), 1),
         "counters": dict(smap.counters),
         "memory": smap.memory_stats(),
     }
-    return smap, stage.finish(summary)
 
 
 def render(
     scene: Scene,
     ids: list[int],
-    smap_loader: Callable[[], Any],
-    stage: StageDir,
-    render_cfg: RenderConfig,
+    out: Path,
+    cfg: RenderConfig,
+    smap: SemanticMap | None,
+    log: FrameLog,
+    depth: bool = True,
 ) -> dict:
-    """Ray cast the map into every frame: pseudo-labels, their confidence and depth."""
-    stage.begin()
-    todo = stage.todo(ids)
-    if not todo and stage.complete:
-        return stage.summary
-    smap = smap_loader() if todo else None
-    for i in progress(todo, f"{scene.name}: render"):
+    """Ray cast the map into every frame: pseudo-labels, their confidence and (with ``depth``)
+    the rendered depth. ``smap`` may be None when ``ids`` is empty."""
+    for i in progress(ids, f"{scene.name}: render"):
         start = time.perf_counter()
         result = smap.render(
             scene.K_color,
             scene.read_pose(i),
             scene.working_size,
-            smoothing_sigma=render_cfg.smoothing_sigma,
+            smoothing_sigma=cfg.smoothing_sigma,
         )
-        write_depth(stage.path, i, result.depth)
-        write_labels(stage.path, i, result.label, result.confidence)
-        stage.record([i], time.perf_counter() - start)
-    return stage.finish(stage.timing())
+        if depth:
+            write_depth(out, i, result.depth)
+        write_labels(out, i, result.label, result.confidence)
+        counts = {
+            "hit": int(result.hit.sum()),
+            "labelled": int((result.label > 0).sum()),
+            "pixels": result.label.size,
+        }
+        log.record([i], time.perf_counter() - start, counts)
+    summary = log.timing()
+    totals = log.totals
+    pixels = totals.get("pixels", 0)
+    for name in ("hit", "labelled"):
+        summary[f"{name}_fraction"] = totals.get(name, 0) / pixels if pixels else None
+    return summary
 
 
 def refine(
-    scene: Scene,
     rgb_scene: Scene,
     ids: list[int],
-    pseudo_dir: Path,
-    stage: StageDir,
-    refine_cfg,
-    segmenter,
-    cache,
+    pseudo: Path,
+    out: Path,
+    cfg: RefineConfig,
+    options: StrategyOptions,
+    sam: PromptableSegmenter,
+    cache: EmbeddingCache | None,
+    log: FrameLog,
+    confidence: Path | None = None,
+    masks: bool = False,
 ) -> dict:
-    """SAM-refined labels of every frame's pseudo-label (``rgb_scene`` gives the SAM image)."""
-    from mapsam.io import write_json
-    from mapsam.refinement import refine_image
+    """SAM-refined labels of the pseudo-labels in ``pseudo`` (``rgb_scene`` gives SAM's image;
+    ``options`` are ``cfg.options()``, resolved once by the caller).
 
-    stage.begin()
-    todo = stage.todo(ids)
-    if not todo and stage.complete:
-        return stage.summary
-    for i in progress(todo, f"{scene.name}: refine"):
+    With ``cfg.confidence_threshold`` each frame's confidence comes from ``pseudo``'s own
+    (as ``render`` writes it), or from ``confidence``, a folder of ``<frame>.png``. ``masks``
+    also writes which mask labelled each pixel (:func:`masks_path`).
+    """
+    from mapsam.io import write_image, write_json
+    from mapsam.refinement import refine_image
+    from mapsam.refinement.refiner import check_same_aspect
+
+    for i in progress(ids, f"{rgb_scene.name}: refine"):
         start = time.perf_counter()
         conf = None
-        if refine_cfg.confidence_threshold is not None:
-            conf = read_confidence(pseudo_dir, i)
-        result = refine_image(
-            segmenter, rgb_scene.read_rgb(i), read_labels(pseudo_dir, i), refine_cfg, conf, cache
+        if cfg.confidence_threshold is not None:
+            path = label_path(confidence, i) if confidence else confidence_path(pseudo, i)
+            conf = read_confidence_image(path)
+        rgb, labels = rgb_scene.read_rgb(i), read_labels(pseudo, i)
+        check_same_aspect(
+            rgb.shape[1::-1], labels.shape[::-1], f"{label_path(pseudo, i)} vs colour"
         )
-        write_json(stage.path / RECORDS_DIR / f"{i}.json", {"frame": i, **result.record()})
-        write_labels(stage.path, i, result.labels)
+        result = refine_image(sam, rgb, labels, cfg, conf, cache, options)
+        write_json(record_path(out, i), {"frame": i, **result.record()})
+        if masks:
+            write_image(masks_path(out, i), (result.winner + 1).astype(np.uint16))
+        write_labels(out, i, result.labels)
         counts = {"prompt_count": len(result.plans), **result.seconds}
-        stage.record([i], time.perf_counter() - start, counts)
-    summary = stage.timing()
+        log.record([i], time.perf_counter() - start, counts)
+    summary = log.timing()
     n = max(summary["frames_computed"], 1)
-    totals = stage.totals
+    totals = log.totals
     summary["prompts_per_frame"] = totals.pop("prompt_count", 0) / n
     summary["ms_per_frame"] = {k: 1000 * v / n for k, v in totals.items()}
-    return stage.finish(summary)
+    return summary
 
 
 def evaluate(

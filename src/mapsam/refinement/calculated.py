@@ -15,17 +15,20 @@ from mapsam.refinement.components import (
     inner_box_centre,
     snapped_centroid,
 )
-from mapsam.refinement.config import RefineConfig
+from mapsam.refinement.config import RefineConfig, StrategyOptions
 from mapsam.refinement.prompts import PlannedPrompt
 from mapsam.refinement.segmenter import Prompt
 
 
-def calculated_prompts(pseudo: np.ndarray, cfg: RefineConfig) -> list[PlannedPrompt]:
-    """Prompts for ``pseudo`` (at the SAM input size), in component order.
+def calculated_prompts(
+    pseudo: np.ndarray, cfg: RefineConfig, opts: StrategyOptions | None = None
+) -> list[PlannedPrompt]:
+    """Prompts for ``pseudo`` (at the SAM input size), in component order; ``opts`` are
+    ``cfg.options()`` (default: resolved here).
 
     With ``max_prompts`` only the largest components are kept (ties: component order).
     """
-    opts = cfg.options()
+    opts = opts or cfg.options()
     min_area = cfg.min_area_fraction * pseudo.size if opts.drop_small else 0
     selected = []
     for comp in find_components(pseudo, cfg.dilation):

@@ -71,11 +71,6 @@ class Component:
         """The prompt box: around the class ``pixels`` or around the dilated ``blob``."""
         return self.blob_bbox if of == "blob" else self.bbox
 
-    def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
-        mask = np.zeros(shape, bool)
-        mask[self.window] = self.pixels
-        return mask
-
 
 def _kernel(size: int) -> np.ndarray:
     return np.ones((size, size), np.uint8)

@@ -23,7 +23,7 @@ from mapsam import labels as nyu40
 from mapsam.camera import Size, format_size
 from mapsam.errors import InputError
 from mapsam.refinement.calculated import calculated_prompts
-from mapsam.refinement.config import RefineConfig, preset_string
+from mapsam.refinement.config import RefineConfig, StrategyOptions, preset_string
 from mapsam.refinement.embedding_cache import EmbeddingCache
 from mapsam.refinement.fill import fill_uncovered
 from mapsam.refinement.fusion import MaskDecision, decide, paint, paint_order
@@ -87,6 +87,8 @@ class RefineResult:
     labels: np.ndarray
     """uint8 NYU40 ids at the pseudo-label's size."""
     cfg: RefineConfig
+    options: StrategyOptions
+    """``cfg``'s preset and overrides, resolved."""
     plans: list[PlannedPrompt]
     decisions: list[MaskDecision]
     winner: np.ndarray
@@ -119,7 +121,7 @@ class RefineResult:
             )
         return {
             "strategy": self.cfg.strategy,
-            "options": preset_string(self.cfg.options()),
+            "options": preset_string(self.options),
             "sam_size": format_size(_size_of(self.winner)),
             "label_size": format_size(_size_of(self.labels)),
             "prompts": prompts,
@@ -129,9 +131,11 @@ class RefineResult:
         }
 
 
-def plan_prompts(pseudo_sam: np.ndarray, cfg: RefineConfig) -> list[PlannedPrompt]:
+def plan_prompts(
+    pseudo_sam: np.ndarray, cfg: RefineConfig, options: StrategyOptions
+) -> list[PlannedPrompt]:
     if cfg.strategy == "calc":
-        return calculated_prompts(pseudo_sam, cfg)
+        return calculated_prompts(pseudo_sam, cfg, options)
     return grid_prompts(_size_of(pseudo_sam), cfg.grid_spacing)
 
 
@@ -140,12 +144,15 @@ def refine(
     pseudo: np.ndarray,
     cfg: RefineConfig,
     confidence: np.ndarray | None = None,
+    options: StrategyOptions | None = None,
 ) -> RefineResult:
     """Refine ``pseudo`` with the frame embedded in ``predictor``.
 
     ``confidence`` (the map's per-pixel confidence at the pseudo-label's size) is used only
-    with ``cfg.confidence_threshold``.
+    with ``cfg.confidence_threshold``. ``options`` are ``cfg.options()``, resolved once by a
+    caller that refines many frames (default: resolved here).
     """
+    options = options or cfg.options()
     pseudo = nyu40.check_label_image(pseudo, "pseudo-label")
     size = predictor.size
     check_same_aspect(_size_of(pseudo), size, "pseudo-label and image")
@@ -159,7 +166,7 @@ def refine(
         confidence = check_confidence(confidence, pseudo.shape, "pseudo-label")
     t0 = time.perf_counter()
     pseudo_sam = resize_labels(pseudo, size)
-    plans = plan_prompts(pseudo_sam, cfg)
+    plans = plan_prompts(pseudo_sam, cfg, options)
     t1 = time.perf_counter()
     decoded_before = predictor.decoder_seconds
     batch = predictor.predict([p.prompt for p in plans])
@@ -167,7 +174,7 @@ def refine(
     decisions = decide(batch, plans, pseudo_sam, cfg)
     masks = guard_masks(batch.masks, decisions, plans, pseudo_sam, cfg)
     painted, winner = paint(masks, decisions, paint_order(decisions, plans), pseudo_sam.shape)
-    labels = fill_uncovered(painted, winner >= 0, pseudo_sam, cfg.options().fill)
+    labels = fill_uncovered(painted, winner >= 0, pseudo_sam, options.fill)
     labels = resize_labels(labels, _size_of(pseudo))
     if cfg.confidence_threshold is not None:
         labels = gate_by_confidence(labels, pseudo, confidence, cfg.confidence_threshold)
@@ -177,7 +184,7 @@ def refine(
         "decoder": predictor.decoder_seconds - decoded_before,
         "fusion": t3 - t2,
     }
-    return RefineResult(labels, cfg, plans, decisions, winner, seconds)
+    return RefineResult(labels, cfg, options, plans, decisions, winner, seconds)
 
 
 def refine_image(
@@ -187,6 +194,7 @@ def refine_image(
     cfg: RefineConfig,
     confidence: np.ndarray | None = None,
     cache: EmbeddingCache | None = None,
+    options: StrategyOptions | None = None,
 ) -> RefineResult:
     """Embed and refine one frame (``cfg.sam_size`` or the pseudo-label's size)."""
     rgb = check_rgb(rgb, "colour image")
@@ -194,6 +202,6 @@ def refine_image(
     check_same_aspect(_size_of(rgb), _size_of(pseudo), "colour image and pseudo-label")
     size = tuple(cfg.sam_size) if cfg.sam_size else _size_of(pseudo)
     predictor = prepare_frame(segmenter, rgb, size, cache)
-    result = refine(predictor, pseudo, cfg, confidence)
+    result = refine(predictor, pseudo, cfg, confidence, options)
     result.seconds["encoder"] = predictor.encoder_seconds
     return result

@@ -6,7 +6,7 @@ AdaBN does, Li et al., "Revisiting Batch Normalization for Practical Domain Adap
 target's statistics serve the target while the source keeps its own, so much of the gain stays
 where it was made and the source does not pay for it. A checkpoint holds the model's own
 statistics (the source's) in its weights and the adapted ones under ``bn_domains``
-(domain name -> buffer name -> tensor); :class:`mapsam.segmentation.inference.Segmenter`
+(domain name -> buffer name -> tensor); :class:`mapsam.segmentation.inference.Labeler`
 applies the set of the scene it processes.
 """
 

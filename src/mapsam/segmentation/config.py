@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from mapsam.camera import Size
@@ -15,6 +16,36 @@ from mapsam.config import option
 BACKBONES = ("efficientnet_lite0", "mobilenet_v3_large", "resnet101")
 DEFAULT_BACKBONE = "efficientnet_lite0"
 """The only backbone with pretrained (ImageNet) weights obtainable here."""
+
+
+@dataclass
+class NetworkConfig:
+    """The source-domain network that labels every frame."""
+
+    checkpoint: Path | None = option(
+        None, "DeepLabV3 checkpoint (mapsam, torchvision or Lightning)"
+    )
+    backbone: str | None = option(
+        None, "backbone of a plain state dict whose keys do not tell it (default: inferred)"
+    )
+    labels_from: Path | None = option(
+        None,
+        "reuse the labels of an earlier `mapsam segment`: its --out folder, or a folder of one "
+        "such folder per scene (the network is then not run; no checkpoint needed)",
+    )
+    trust_checkpoint: bool = option(
+        False, "allow a checkpoint that holds pickled Python objects (only files you trust)"
+    )
+    batch_size: int = option(
+        8, "frames per forward pass (on a 2-core CPU at 320x240, 4 is fastest per frame)"
+    )
+    bn_domain: str = option(
+        "auto",
+        "batch-norm statistics of an adapted checkpoint: auto (the scene's domain when the "
+        "checkpoint holds it, else the source's), source, or a domain name",
+    )
+    fp16: bool = option(False, "half precision inference (CUDA only)")
+    device: str = option("auto", "torch device: auto (CUDA when present), cpu, cuda, cuda:1")
 
 
 @dataclass

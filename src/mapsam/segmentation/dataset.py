@@ -1,7 +1,7 @@
 """Training samples: frames of Scene folders with their labels, and the augmentation.
 
 A sample is a frame of a scene plus where its labels come from: the scene's GT (source
-training) or a folder of label PNGs named ``<frame_id>.png`` (pseudo / refined labels for
+training) or a label folder (:mod:`mapsam.data.label_folder`: pseudo / refined labels for
 adaptation), so source training and continual adaptation share one dataset. Augmentation
 (Liu et al.'s: rotation +-10 deg, horizontal flip 0.5, colour jitter 0.3/0.3/0.3/0.05) moves
 image and labels together (labels by nearest neighbour, 0 = ignored where rotation leaves no
@@ -22,10 +22,10 @@ from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as TF
 
 from mapsam import labels as nyu40
+from mapsam.data.label_folder import label_path, read_label_image
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames
 from mapsam.errors import InputError
-from mapsam.io import read_single_channel
 from mapsam.segmentation.config import AugmentConfig
 from mapsam.segmentation.model import to_input
 
@@ -53,7 +53,7 @@ def scene_frames(
         frame_ids = select_frames(scene).valid
     folder = Path(label_dir) if label_dir is not None else None
     return [
-        LabelledFrame(scene, i, folder / f"{i}.png" if folder is not None else None)
+        LabelledFrame(scene, i, label_path(folder, i) if folder is not None else None)
         for i in frame_ids
     ]
 
@@ -65,9 +65,7 @@ def read_labels(sample: LabelledFrame) -> np.ndarray:
         if gt is None:
             raise InputError(f"{sample.scene.root}: frame {sample.frame_id} has no GT labels")
         return gt
-    labels = nyu40.check_label_image(
-        read_single_channel(sample.labels, (np.uint8,), "label image"), str(sample.labels)
-    )
+    labels = read_label_image(sample.labels)
     size = sample.scene.working_size
     if (labels.shape[1], labels.shape[0]) != size:
         raise InputError(

@@ -1,33 +1,29 @@
-"""Running the network: batched over frames, on the chosen device, probabilities and labels.
+"""Running DeepLabV3 (the :class:`Labeler`): batched over frames, on the chosen device.
 
 Predictions come at the resolution of the images given (a Scene's working size): DeepLabV3
-upsamples its logits to the input size. What ``mapsam segment`` writes per frame:
-``<out>/<frame_id>.png`` (uint8 NYU40 labels) and ``<out>/confidence/<frame_id>.png`` (uint8,
-the top class probability times 255), plus ``segment.json`` (run record, mIoU when GT exists).
+upsamples its logits to the input size. The segment stage (:mod:`mapsam.pipeline.stages`)
+writes them as a label folder. "Labeler" names SAM (the promptable segmenter) only.
 """
 
 from __future__ import annotations
 
 import itertools
-import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
 from mapsam import labels as nyu40
-from mapsam.data.label_folder import write_labels
 from mapsam.data.scannet import Scene
 from mapsam.device import pick_device
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.io import write_json
 from mapsam.progress import progress
 from mapsam.segmentation.bn_domains import pick_domain, resolve_domain, using_bn
-from mapsam.segmentation.checkpoint import load_checkpoint
+from mapsam.segmentation.checkpoint import Checkpoint, load_checkpoint
+from mapsam.segmentation.config import NetworkConfig
 from mapsam.segmentation.model import to_input
 
 
@@ -49,13 +45,12 @@ class Prediction:
         return self.probs[i].permute(1, 2, 0).cpu().numpy()
 
 
-class Segmenter:
-    """A model in eval mode on a device, run in batches; fp16 autocast optional on CUDA.
+class Labeler:
+    """DeepLabV3 in eval mode on a device, run in batches; fp16 autocast optional on CUDA.
 
-    The default batch of 4 is the fastest per frame on a 2-core CPU at 320x240 (batches of 8
-    run slower per frame there); a GPU takes more. ``bn_domains`` are batch-norm statistics
-    per domain (:mod:`mapsam.segmentation.bn_domains`); ``domain`` picks one by name, or with
-    ``auto`` :meth:`predict_scene` uses the scene's own domain when one is held.
+    ``bn_domains`` are batch-norm statistics per domain
+    (:mod:`mapsam.segmentation.bn_domains`); ``domain`` picks one by name, or with ``auto``
+    :meth:`predict_scene` uses the scene's own domain when one is held.
     """
 
     def __init__(
@@ -63,7 +58,7 @@ class Segmenter:
         model: nn.Module,
         device: torch.device | str = "auto",
         fp16: bool = False,
-        batch_size: int = 4,
+        batch_size: int = NetworkConfig.batch_size,
         bn_domains: dict[str, dict[str, torch.Tensor]] | None = None,
         domain: str = "auto",
     ) -> None:
@@ -78,20 +73,6 @@ class Segmenter:
         self.bn_domains = dict(bn_domains or {})
         self.domain = domain
         pick_domain(self.bn_domains, domain)  # an unknown name fails here, before any work
-
-    @classmethod
-    def from_checkpoint(
-        cls,
-        path: str | Path,
-        device: torch.device | str = "auto",
-        fp16: bool = False,
-        batch_size: int = 4,
-        backbone: str | None = None,
-        trusted: bool = False,
-        domain: str = "auto",
-    ) -> Segmenter:
-        ckpt = load_checkpoint(path, backbone=backbone, trusted=trusted)
-        return cls(ckpt.model, device, fp16, batch_size, ckpt.bn_domains, domain)
 
     def domain_for(self, scene: Scene | None) -> str:
         """The batch-norm statistics used for ``scene`` (``source`` = the model's own)."""
@@ -126,72 +107,29 @@ class Segmenter:
             yield batch, self.predict(np.stack([scene.read_rgb(i) for i in batch]), scene)
 
 
-def evaluate(segmenter: Segmenter, samples: Sequence) -> ConfusionMatrix:
+def evaluate(labeler: Labeler, samples: Sequence) -> ConfusionMatrix:
     """Confusion matrix of the network over ``samples`` (LabelledFrame) against their labels."""
     from mapsam.segmentation.dataset import read_labels
 
     cm = ConfusionMatrix()
     for _, run in itertools.groupby(samples, key=lambda s: s.scene):
         frames = list(run)  # batches stay within a scene: its domain picks the statistics
-        for start in range(0, len(frames), segmenter.batch_size):
-            batch = frames[start : start + segmenter.batch_size]
+        for start in range(0, len(frames), labeler.batch_size):
+            batch = frames[start : start + labeler.batch_size]
             rgb = np.stack([s.scene.read_rgb(s.frame_id) for s in batch])
-            pred = segmenter.predict(rgb, batch[0].scene)
+            pred = labeler.predict(rgb, batch[0].scene)
             for labels, s in zip(pred.labels, batch, strict=True):
                 cm.update(labels, read_labels(s))
     return cm
 
 
-def _gt_reader(scene: Scene, frame_id: int | None) -> tuple[bool, str | None]:
-    """Whether GT can be scored; raw ScanNet GT without its id mapping is not an error here."""
-    if frame_id is None or not scene.has_gt:
-        return False, None
-    try:
-        scene.read_gt(frame_id)
-    except InputError as e:
-        return False, str(e)
-    return True, None
-
-
-def segment_scene(
-    segmenter: Segmenter,
-    scene: Scene,
-    out_dir: str | Path,
-    frame_ids: Sequence[int] | None = None,
-    record: dict | None = None,
-) -> dict:
-    """Segment frames of ``scene`` into ``out_dir``; returns (and writes) the run summary.
-
-    Frames with GT are scored, so the summary holds the network's mIoU over them (all frames
-    given, not only the protocol's first 80%).
-    """
-    out_dir = Path(out_dir)
-    ids = list(scene.frame_ids if frame_ids is None else frame_ids)
-    score, why_not = _gt_reader(scene, ids[0] if ids else None)
-    cm = ConfusionMatrix()
-    scored = 0
-    start = time.perf_counter()
-    for batch, pred in segmenter.predict_scene(scene, ids):
-        confidence = pred.confidence
-        for k, i in enumerate(batch):
-            write_labels(out_dir, i, pred.labels[k], confidence[k])
-            gt = scene.read_gt(i) if score else None
-            if gt is not None:
-                cm.update(pred.labels[k], gt)
-                scored += 1
-    seconds = time.perf_counter() - start
-    summary = {
-        **(record or {}),
-        "scene": str(scene.root),
-        "frames": len(ids),
-        "seconds": seconds,
-        "frames_per_second": len(ids) / seconds if seconds > 0 else None,
-        "device": str(segmenter.device),
-        "fp16": segmenter.fp16,
-        "scored_frames": scored,
-        "evaluation": cm.to_dict() if cm.pixels else None,
-    }
-    if why_not:
-        summary["not_scored"] = why_not
-    write_json(out_dir / "segment.json", summary)
-    return summary
+def load_labeler(cfg: NetworkConfig) -> tuple[Labeler, Checkpoint]:
+    """The labeler ``cfg`` describes (the one factory of DeepLab models that label frames) and
+    the checkpoint it came from; a missing or bad checkpoint fails here, before any work."""
+    if cfg.checkpoint is None:
+        raise InputError("no DeepLab checkpoint given (--checkpoint CKPT)")
+    ckpt = load_checkpoint(cfg.checkpoint, backbone=cfg.backbone, trusted=cfg.trust_checkpoint)
+    labeler = Labeler(
+        ckpt.model, cfg.device, cfg.fp16, cfg.batch_size, ckpt.bn_domains, cfg.bn_domain
+    )
+    return labeler, ckpt

@@ -19,7 +19,7 @@ from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.segmentation.inference import Segmenter
+from mapsam.segmentation.inference import Labeler
 
 GROUPINGS = ("domain", "scene", "all")
 
@@ -40,7 +40,7 @@ def shared_miou(cm: ConfusionMatrix, classes: np.ndarray) -> float:
 
 
 def score_groups(
-    segmenter: Segmenter,
+    labeler: Labeler,
     scenes: Sequence[str | Path],
     group_by: str = "domain",
     every: int = 1,
@@ -61,7 +61,7 @@ def score_groups(
             raise InputError(f"{scene.root}: no frame with GT labels to score")
         group = scene_group(scene, group_by)
         cm = matrices.setdefault(group, ConfusionMatrix())
-        for batch, pred in segmenter.predict_scene(scene, ids, desc=f"score {scene.name}"):
+        for batch, pred in labeler.predict_scene(scene, ids, desc=f"score {scene.name}"):
             for k, i in enumerate(batch):
                 cm.update(pred.labels[k], scene.read_gt(i))
         frames[group] = frames.get(group, 0) + len(ids)

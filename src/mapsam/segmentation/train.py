@@ -55,7 +55,7 @@ from mapsam.segmentation.feature_cache import (
     upsample,
     weights_hash,
 )
-from mapsam.segmentation.inference import Segmenter, evaluate
+from mapsam.segmentation.inference import Labeler, evaluate
 from mapsam.segmentation.model import build_model
 
 Plan = Callable[[int], Sequence[int]]
@@ -121,11 +121,31 @@ def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
     return max(0.0, 1 - (step - cfg.warmup_steps) / rest) ** cfg.poly_power
 
 
-def _optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """``cfg.optimizer`` over the trainable parameters (``fit`` and the online trainer)."""
     params = [p for p in model.parameters() if p.requires_grad]
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(params, cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
     return torch.optim.Adam(params, cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def train_step(
+    forward: Callable[[torch.Tensor], torch.Tensor],
+    optimizer: torch.optim.Optimizer,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+    weights: torch.Tensor | None,
+) -> float | None:
+    """One optimizer step of (weighted) cross entropy, unknown pixels ignored, on logits
+    upsampled to the targets; None, and no step, when no pixel of the batch is labelled."""
+    if not (targets != IGNORE_INDEX).any():
+        return None
+    out = upsample(forward(inputs), targets.shape[-2:])
+    loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.item()
 
 
 def summary_path(checkpoint: Path) -> Path:
@@ -181,7 +201,7 @@ def fit(
     # keeps the speed and changes nothing measurable.
     torch.set_flush_denormal(True)
     model.to(device)
-    optimizer = _optimizer(model, cfg)
+    optimizer = make_optimizer(model, cfg)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: lr_factor(step, total_steps, cfg)
     )
@@ -189,7 +209,7 @@ def fit(
     scores = dict(evaluators or {})
     if val_samples:
         scores["val"] = lambda m: evaluate(
-            Segmenter(m, device, batch_size=cfg.batch_size), val_samples
+            Labeler(m, device, batch_size=cfg.batch_size), val_samples
         )
     history: list[dict[str, Any]] = []
     start_epoch = 0
@@ -223,17 +243,10 @@ def fit(
         losses = []
         desc = f"train epoch {epoch + 1}/{cfg.epochs}"
         for images, targets in progress(loader, desc, total=len(loader), unit="step"):
-            images, targets = images.to(device), targets.to(device)
-            if not (targets != IGNORE_INDEX).any():
-                scheduler.step()
-                continue
-            out = upsample(forward(images), targets.shape[-2:])
-            loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            loss = train_step(forward, optimizer, images.to(device), targets.to(device), weights)
             scheduler.step()
-            losses.append(loss.item())
+            if loss is not None:
+                losses.append(loss)
         entry: dict[str, Any] = {
             "epoch": epoch + 1,
             "loss": float(np.mean(losses)) if losses else None,
@@ -463,7 +476,7 @@ def train_source(
         device = pick_device(cfg.train.device)
         subset = spread(train_samples, cfg.train_eval)
         evaluators["train"] = lambda m: evaluate(
-            Segmenter(m, device, batch_size=cfg.train.batch_size), subset
+            Labeler(m, device, batch_size=cfg.train.batch_size), subset
         )
     result = fit(
         model,

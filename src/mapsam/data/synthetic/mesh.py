@@ -192,10 +192,6 @@ class SceneMesh:
     def add(self, tris: Triangles, material: int, instance: int) -> None:
         self._chunks.append((tris, material, instance))
 
-    @property
-    def triangle_count(self) -> int:
-        return sum(len(t.corners) for t, _, _ in self._chunks)
-
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(N, 9) float32 vertices (see VERTEX_FLOATS) and (N,) int32 instance ids, N = 3 x tris."""
         verts, inst = [], []

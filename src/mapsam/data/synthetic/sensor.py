@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from mapsam.camera import pixel_grid
+from mapsam.camera import pixel_rays
 from mapsam.data.scannet import DEPTH_SHIFT
 
 
@@ -71,8 +71,7 @@ class DepthSensor:
     ) -> None:
         w, h = size
         self.cfg = cfg
-        u, v = pixel_grid(w, h, np.zeros(1, np.float32))
-        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+        rays = pixel_rays(np.asarray(K), size, np.zeros(1, np.float32))
         self.rays = (rays / np.linalg.norm(rays, axis=-1, keepdims=True)).astype(np.float32)
         self.bank = NoiseBank((h, w), rng) if cfg.noise else None
 
