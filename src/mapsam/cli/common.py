@@ -31,10 +31,17 @@ def add_every_argument(parser: argparse.ArgumentParser, what: str) -> None:
     )
 
 
-def add_device_argument(parser: argparse.ArgumentParser) -> None:
+def add_map_stage_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
+    """What ``mapsam map`` and ``render`` share: which frames, the torch device, the scene
+    flags and ``--json``."""
+    add_every_argument(parser, verb)
     parser.add_argument(
         "--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)"
     )
+    parser.add_argument(
+        "--json", action="store_true", help="print the run record as one JSON object"
+    )
+    add_scene_arguments(parser)
 
 
 def open_scene(path: str, args: argparse.Namespace):

@@ -12,12 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapsam.cli.common import (
-    add_device_argument,
-    add_every_argument,
-    add_scene_arguments,
-    print_json,
-)
+from mapsam.cli.common import add_map_stage_arguments, print_json
 
 HELP = "fuse a scene's depth and labels into a semantic TSDF map"
 
@@ -36,11 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         required=True,
         help="map file to write (.npz); mesh (.ply) and record (.json) beside",
     )
-    add_every_argument(p, "integrate")
     p.add_argument("--no-mesh", action="store_true", help="do not export the mesh")
-    add_device_argument(p)
-    p.add_argument("--json", action="store_true", help="print the run record as one JSON object")
-    add_scene_arguments(p)
+    add_map_stage_arguments(p, "integrate")
     add_arguments(p, MapConfig)
     p.set_defaults(run=run)
 

@@ -13,12 +13,7 @@ from __future__ import annotations
 
 import argparse
 
-from mapsam.cli.common import (
-    add_device_argument,
-    add_every_argument,
-    add_scene_arguments,
-    print_json,
-)
+from mapsam.cli.common import add_map_stage_arguments, print_json
 
 HELP = "ray cast a semantic map into a scene's frames"
 
@@ -31,11 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("map", help="map file written by 'mapsam map'")
     p.add_argument("scene", help="scene folder (ScanNet layout) whose poses are rendered")
     p.add_argument("--out", required=True, help="output folder for <frame_id>.png pseudo-labels")
-    add_every_argument(p, "render")
     p.add_argument("--depth", action="store_true", help="also write rendered depth (uint16 mm)")
-    add_device_argument(p)
-    p.add_argument("--json", action="store_true", help="print the run record as one JSON object")
-    add_scene_arguments(p)
+    add_map_stage_arguments(p, "render")
     add_arguments(p, RenderConfig)
     p.set_defaults(run=run)
 
