@@ -152,3 +152,12 @@ def test_bad_periods_are_clear_errors():
     model = build_model("mobilenet_v3_large", pretrained=False)
     with pytest.raises(InputError, match="keyframe_every 0: must be >= 1"):
         OnlineLoop(model, None, loop_config(keyframe_every=0))
+
+
+def test_the_trainer_takes_the_optimizer_it_is_told(stream):
+    from mapsam.adaptation.online import Trainer
+
+    model = build_model("mobilenet_v3_large", pretrained=False)
+    for name, kind in (("adam", torch.optim.Adam), ("sgd", torch.optim.SGD)):
+        cfg = loop_config(train=TrainConfig(optimizer=name, batch_size=2, lr=1e-4, device="cpu"))
+        assert type(Trainer(model, cfg, torch.device("cpu")).optimizer) is kind
