@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapsam.refinement.config import RefineConfig
+from mapsam.refinement.config import RefineConfig, StrategyOptions
 from mapsam.refinement.embedding_cache import EmbeddingCache
 from mapsam.refinement.refiner import RefineResult, embed_for_refining, refine
 from mapsam.refinement.segmenter import FramePredictor, PromptableSegmenter
@@ -38,11 +38,13 @@ def refine_frames(
     load: Callable[[int], FrameInputs],
     cfg: RefineConfig,
     cache: EmbeddingCache | None = None,
+    options: StrategyOptions | None = None,
 ) -> Iterator[tuple[int, RefineResult]]:
     """``(id, result)`` for each of ``ids`` in order, ``load``-ing and embedding one frame ahead.
 
     ``load`` runs on the worker thread. ``result.seconds`` holds the frame's own encoder time
     (it overlaps the previous frame's decoding, so the parts add up to more than the wall time).
+    ``options`` are ``cfg.options()``, resolved once by the caller (default: per frame).
     """
 
     def prepare(i: int) -> tuple[FrameInputs, FramePredictor]:
@@ -54,6 +56,6 @@ def refine_frames(
         for k, i in enumerate(ids):
             inputs, predictor = ahead.result()
             ahead = worker.submit(prepare, ids[k + 1]) if k + 1 < len(ids) else None
-            result = refine(predictor, inputs.pseudo, cfg, inputs.confidence)
+            result = refine(predictor, inputs.pseudo, cfg, inputs.confidence, options)
             result.seconds["encoder"] = predictor.encoder_seconds
             yield i, result

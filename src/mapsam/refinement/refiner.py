@@ -24,7 +24,7 @@ from mapsam import labels as nyu40
 from mapsam.camera import Size, format_size
 from mapsam.errors import InputError
 from mapsam.refinement.calculated import calculated_prompts
-from mapsam.refinement.config import RefineConfig, preset_string
+from mapsam.refinement.config import RefineConfig, StrategyOptions, preset_string
 from mapsam.refinement.embedding_cache import EmbeddingCache
 from mapsam.refinement.fill import fill_uncovered
 from mapsam.refinement.fusion import MaskDecision, decide, paint, paint_order
@@ -88,6 +88,8 @@ class RefineResult:
     labels: np.ndarray
     """uint8 NYU40 ids at the pseudo-label's size."""
     cfg: RefineConfig
+    options: StrategyOptions
+    """``cfg``'s preset and overrides, resolved."""
     plans: list[PlannedPrompt]
     decisions: list[MaskDecision]
     winner: np.ndarray
@@ -120,7 +122,7 @@ class RefineResult:
             )
         return {
             "strategy": self.cfg.strategy,
-            "options": preset_string(self.cfg.options()),
+            "options": preset_string(self.options),
             "sam_size": format_size(_size_of(self.winner)),
             "label_size": format_size(_size_of(self.labels)),
             "prompts": prompts,
@@ -130,9 +132,11 @@ class RefineResult:
         }
 
 
-def plan_prompts(pseudo_sam: np.ndarray, cfg: RefineConfig) -> list[PlannedPrompt]:
+def plan_prompts(
+    pseudo_sam: np.ndarray, cfg: RefineConfig, options: StrategyOptions
+) -> list[PlannedPrompt]:
     if cfg.strategy == "calc":
-        return calculated_prompts(pseudo_sam, cfg)
+        return calculated_prompts(pseudo_sam, cfg, options)
     return grid_prompts(_size_of(pseudo_sam), cfg.grid_spacing)
 
 
@@ -141,12 +145,15 @@ def refine(
     pseudo: np.ndarray,
     cfg: RefineConfig,
     confidence: np.ndarray | None = None,
+    options: StrategyOptions | None = None,
 ) -> RefineResult:
     """Refine ``pseudo`` with the frame embedded in ``predictor``.
 
     ``confidence`` (the map's per-pixel confidence at the pseudo-label's size) is used only
-    with ``cfg.confidence_threshold``.
+    with ``cfg.confidence_threshold``. ``options`` are ``cfg.options()``, resolved once by a
+    caller that refines many frames (default: resolved here).
     """
+    options = options or cfg.options()
     pseudo = nyu40.check_label_image(pseudo, "pseudo-label")
     size = predictor.size
     check_same_aspect(_size_of(pseudo), size, "pseudo-label and image")
@@ -160,7 +167,7 @@ def refine(
         confidence = check_confidence(confidence, pseudo.shape, "pseudo-label")
     t0 = time.perf_counter()
     pseudo_sam = resize_labels(pseudo, size)
-    plans = plan_prompts(pseudo_sam, cfg)
+    plans = plan_prompts(pseudo_sam, cfg, options)
     t1 = time.perf_counter()
     decoded_before = predictor.decoder_seconds
     batch = predictor.predict([p.prompt for p in plans])
@@ -168,7 +175,7 @@ def refine(
     decisions = decide(batch, plans, pseudo_sam, cfg)
     masks = guard_masks(batch.masks, decisions, plans, pseudo_sam, cfg)
     painted, winner = paint(masks, decisions, paint_order(decisions, plans), pseudo_sam.shape)
-    labels = fill_uncovered(painted, winner >= 0, pseudo_sam, cfg.options().fill)
+    labels = fill_uncovered(painted, winner >= 0, pseudo_sam, options.fill)
     labels = resize_labels(labels, _size_of(pseudo))
     if cfg.confidence_threshold is not None:
         labels = gate_by_confidence(labels, pseudo, confidence, cfg.confidence_threshold)
@@ -178,7 +185,7 @@ def refine(
         "decoder": predictor.decoder_seconds - decoded_before,
         "fusion": t3 - t2,
     }
-    return RefineResult(labels, cfg, plans, decisions, winner, seconds)
+    return RefineResult(labels, cfg, options, plans, decisions, winner, seconds)
 
 
 def embed_for_refining(
@@ -203,9 +210,10 @@ def refine_image(
     cfg: RefineConfig,
     confidence: np.ndarray | None = None,
     cache: EmbeddingCache | None = None,
+    options: StrategyOptions | None = None,
 ) -> RefineResult:
     """Embed and refine one frame (``cfg.sam_size`` or the pseudo-label's size)."""
     predictor = embed_for_refining(segmenter, rgb, pseudo, cfg, cache)
-    result = refine(predictor, pseudo, cfg, confidence)
+    result = refine(predictor, pseudo, cfg, confidence, options)
     result.seconds["encoder"] = predictor.encoder_seconds
     return result
