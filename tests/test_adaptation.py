@@ -353,3 +353,20 @@ def test_frozen_batch_norm_keeps_the_source_statistics(inputs, tmp_path):
     assert adapted.bn_domains == {}
     own, original = bn_state(adapted.model), bn_state(load_checkpoint(ckpt).model)
     assert all(torch.equal(own[k], original[k]) for k in own)
+
+
+def test_only_independent_labelling_is_spread_over_workers(inputs):
+    """Sequential scene k is labelled by the model adapted on the scenes before it: no parallel
+    labelling there; independent scenes are all labelled by the source model."""
+    from mapsam.adaptation.sequence import parallel_labelling
+    from mapsam.pipeline.executor import ExecutorConfig
+
+    _, _, labels_run, _ = inputs
+    ray = ExecutorConfig(executor="ray")
+    cfg = config(None)
+    with pytest.raises(InputError, match="--mode sequential labels each scene with the model"):
+        parallel_labelling(cfg, ray)
+    assert not parallel_labelling(cfg, ExecutorConfig())
+    cfg.mode = "independent"
+    assert parallel_labelling(cfg, ray)
+    assert not parallel_labelling(config(labels_run), ray), "--labels-from: nothing to label"

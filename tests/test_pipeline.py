@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -287,3 +288,15 @@ def test_labels_from_a_run_are_found_by_scene_id_not_folder_name(tiny_inputs, cl
     write_tiny_scene(other_room, n=10, size=SIZE)
     with pytest.raises(InputError, match=r"no outputs of scene .* holds another scene \(id"):
         labels_from_run(run, Scene(other_room, size=SIZE), "refined")
+
+
+def test_the_ray_executor_without_ray_says_how_to_install_it(tiny_inputs, tmp_path, capsys,
+                                                             monkeypatch):  # fmt: skip
+    scene, ckpt = tiny_inputs
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as where it is missing
+    args = ["run", str(scene), "--checkpoint", str(ckpt), "--executor", "ray"]
+    assert main([*args, "--out", str(tmp_path / "run")]) == 2
+    assert (
+        "needs Ray, which is not installed: pip install -e '.[cluster]'" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "run").exists()

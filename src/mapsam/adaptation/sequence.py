@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
@@ -35,6 +35,7 @@ from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_json
+from mapsam.pipeline.executor import ExecutorConfig, execute
 from mapsam.pipeline.layout import METRICS_FILE as PIPELINE_METRICS
 from mapsam.pipeline.layout import SceneRun
 from mapsam.pipeline.stage_dir import is_complete
@@ -54,6 +55,10 @@ from mapsam.segmentation.dataset import (
 )
 from mapsam.segmentation.inference import Segmenter, evaluate
 from mapsam.segmentation.train import fit
+
+if TYPE_CHECKING:
+    from mapsam.pipeline.config import RunConfig
+    from mapsam.pipeline.run import Models
 
 ADAPT_KIND = "adapt"
 """The kind of folder ``mapsam adapt`` owns (see mapsam.output_folder)."""
@@ -124,26 +129,65 @@ class SceneLabeller:
     adapted so far; outputs live in ``RUN/labels`` and are reused on resume."""
 
     def __init__(self, root: Path, cfg: AdaptConfig, device: torch.device) -> None:
-        from mapsam.pipeline.config import RunConfig
-
-        self.root = root / LABELS_DIR
-        record = read_json(cfg.pipeline_config, "pipeline config") if cfg.pipeline_config else {}
-        self.run_cfg = from_args(RunConfig, record)
-        self.run_cfg.frames.size, self.run_cfg.frames.label_map = cfg.size, cfg.label_map
-        self.labels = cfg.labels
+        self.job = LabelJob(root / LABELS_DIR, labelling_config(cfg), cfg.labels)
         self.device = device
         self._sam = None
 
     def __call__(self, scene_dir: Path, model: nn.Module, weights: Path) -> Path:
-        from mapsam.io import file_sha256
-        from mapsam.pipeline.run import Models, run_scene
         from mapsam.refinement.backends import build_segmenter
 
         if self._sam is None:
-            self._sam = build_segmenter(self.run_cfg.sam)
-        segmenter = Segmenter(model, self.device, batch_size=self.run_cfg.network.batch_size)
-        models = Models(segmenter, self._sam, file_sha256(weights))
-        metrics = run_scene(scene_dir, self.root, self.run_cfg, models)
+            self._sam = build_segmenter(self.job.cfg.sam)
+        return self.job.run(scene_dir, self.job.models(model, weights, self._sam, self.device))
+
+
+def labelling_config(cfg: AdaptConfig) -> RunConfig:
+    """The pipeline settings that label scenes here: ``--pipeline-config``'s, at the run's size."""
+    from mapsam.pipeline.config import RunConfig
+
+    record = read_json(cfg.pipeline_config, "pipeline config") if cfg.pipeline_config else {}
+    run_cfg = from_args(RunConfig, record)
+    run_cfg.frames.size, run_cfg.frames.label_map = cfg.size, cfg.label_map
+    return run_cfg
+
+
+@dataclass
+class LabelJob:
+    """The pipeline on one scene of ``RUN/labels``; returns its ``labels`` folder. As a job of
+    :mod:`mapsam.pipeline.executor` it labels with the source ``checkpoint`` (the independent
+    mode's teacher for every scene), loaded once per worker."""
+
+    root: Path
+    cfg: RunConfig
+    labels: str
+    checkpoint: Path | None = None
+    device: str = "auto"
+
+    def models(self, model: nn.Module, weights: Path, sam: Any, device: torch.device) -> Models:
+        """The pipeline's models around ``model``; its weights file ``weights`` keys the labels."""
+        from mapsam.io import file_sha256
+        from mapsam.pipeline.run import Models
+
+        segmenter = Segmenter(model, device, batch_size=self.cfg.network.batch_size)
+        return Models(segmenter, sam, file_sha256(weights))
+
+    def models_key(self) -> str:
+        from mapsam.pipeline.stage_dir import params_key
+
+        sam = to_dict(self.cfg.sam)
+        return params_key({"checkpoint": str(self.checkpoint), "sam": sam, "device": self.device})
+
+    def load_models(self) -> Models:
+        from mapsam.refinement.backends import build_segmenter
+
+        device = pick_device(self.device)
+        model = load_checkpoint(self.checkpoint, device=device).model
+        return self.models(model, self.checkpoint, build_segmenter(self.cfg.sam), device)
+
+    def run(self, scene_dir: Path, models: Models) -> Path:
+        from mapsam.pipeline.run import run_scene
+
+        metrics = run_scene(Path(scene_dir), self.root, self.cfg, models)
         return self.root / metrics["dirs"][self.labels]
 
 
@@ -237,6 +281,31 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def parallel_labelling(cfg: AdaptConfig, executor: ExecutorConfig) -> bool:
+    """Whether the scenes are labelled up front by ``executor`` (Ray), not one by one here.
+
+    Only the independent mode labels every scene with the same model, the source checkpoint, so
+    only its labelling can run in parallel, with the same labels as labelling scene by scene.
+    The sequential mode labels scene k with the model adapted on scenes 0..k-1: it is refused
+    (label with the source model up front by ``mapsam run --executor ray`` and pass its folder
+    as ``--labels-from``: another experiment, on the source model's labels). With
+    ``--labels-from`` nothing is labelled here."""
+    if executor.executor == "local":
+        return False
+    if cfg.labels_from is not None:
+        print("notice: --labels-from is given, so no scene is labelled here: the executor has "
+              "nothing to do", file=sys.stderr)  # fmt: skip
+        return False
+    if cfg.mode == "sequential":
+        raise InputError(
+            f"--executor {executor.executor} labels scenes in parallel, but --mode sequential "
+            "labels each scene with the model adapted on the scenes before it; use --mode "
+            "independent, or label every scene with the source model first (`mapsam run SCENES "
+            "--executor ray --out RUN`) and adapt on those labels with --labels-from RUN"
+        )
+    return True
+
+
 def adapt_sequence(
     scene_dirs: Sequence[str | Path],
     checkpoint: str | Path,
@@ -245,13 +314,16 @@ def adapt_sequence(
     source_train: Sequence[str | Path] | None = (),
     source_val: Sequence[str | Path] | None = (),
     on_scene: Callable[[dict[str, Any]], None] | None = None,
+    executor: ExecutorConfig | None = None,
 ) -> dict[str, Any]:
     """Adapt ``checkpoint`` on ``scene_dirs`` in order; writes ``OUT/adapt.json`` (see module).
 
     ``source_train`` feeds replay and ``source_val`` scores forgetting; None takes the scenes the
-    checkpoint's record names."""
+    checkpoint's record names. ``executor`` labels the scenes (see :func:`parallel_labelling`)."""
     root = Path(out)
     cfg.replay.validate()
+    executor = (executor or ExecutorConfig()).validate()
+    parallel = parallel_labelling(cfg, executor)
     if len(scene_dirs) == 0:
         raise InputError("no scenes to adapt on")
 
@@ -277,6 +349,12 @@ def adapt_sequence(
     source_frames = [f for s in sources for f in scene_frames(s, select_frames(s).valid)]
     source_val_frames = [f for s in (read(d) for d in source_val) for f in scene_frames(s)]
     labeller = SceneLabeller(root, cfg, device) if cfg.labels_from is None else None
+    label_dirs = None
+    if parallel:  # every scene's teacher is the source model: label them all up front
+        job = dataclasses.replace(
+            labeller.job, checkpoint=Path(checkpoint), device=cfg.train.device
+        )
+        label_dirs = execute(job, [s.root for s in scenes], executor)
 
     val_sets = {s.name: scene_frames(s, select_frames(s).validation) for s in scenes}
     record: dict[str, Any] = {
@@ -301,7 +379,9 @@ def adapt_sequence(
             weights = Path(checkpoint)
         if cfg.bn == "domain" and cfg.mode == "sequential":  # go on from this domain's so far
             apply_bn_state(model, domain_bn.get(domain, source_bn))
-        if labeller is not None:
+        if label_dirs is not None:
+            label_dir = label_dirs[k]
+        elif labeller is not None:
             label_dir = labeller(scene.root, model, weights)
         else:
             label_dir = labels_from_run(cfg.labels_from, scene, cfg.labels)

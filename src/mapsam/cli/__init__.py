@@ -14,7 +14,7 @@ import importlib
 import sys
 
 from mapsam import __version__
-from mapsam.errors import InputError
+from mapsam.errors import InputError, ScenesFailed
 
 COMMANDS = {
     "info": "mapsam.cli.info",
@@ -68,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"mapsam {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except ScenesFailed as e:
+        print(f"mapsam {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"mapsam {args.command}: interrupted; finished outputs are kept", file=sys.stderr)
         return 130

@@ -16,6 +16,7 @@ HELP = "fine-tune DeepLabV3 scene after scene on its own refined/pseudo labels, 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.adaptation.config import AdaptConfig
     from mapsam.config import add_arguments
+    from mapsam.pipeline.executor import ExecutorConfig
 
     p = sub.add_parser(
         "adapt",
@@ -38,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="source validation scenes, scored for forgetting (default: from the record)",
     )
     add_arguments(p, AdaptConfig, skip=("freeze_bn",))  # --bn frozen says it
+    add_arguments(p, ExecutorConfig)  # labels the scenes of --mode independent in parallel
     p.set_defaults(run=run)
 
 
@@ -47,9 +49,11 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args
     from mapsam.io import write_bytes, write_text
     from mapsam.output_folder import owned_folder
+    from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.report.adaptation import adaptation_figure, adaptation_table
 
     cfg = from_args(AdaptConfig, args)
+    executor = from_args(ExecutorConfig, args).validate()  # before the folder is made
 
     def report(step: dict) -> None:
         before, after, teacher = step["before"], step["after"], step["label_miou"]
@@ -65,7 +69,14 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     with owned_folder(out, ADAPT_KIND, legacy_record=METRICS_FILE):
         result = adapt_sequence(
-            args.scenes, args.checkpoint, out, cfg, args.source_scenes, args.source_val, report
+            args.scenes,
+            args.checkpoint,
+            out,
+            cfg,
+            args.source_scenes,
+            args.source_val,
+            report,
+            executor,
         )
         runs = {cfg.labels: result}
         write_bytes(out / FIGURE_FILE, adaptation_figure(runs))

@@ -17,6 +17,7 @@ BENCHES: dict[str, str] = {
     "refine": "mapsam.refinement.bench",
     "refine-guard": "mapsam.refinement.guard_bench",
     "mapping": "mapsam.mapping.bench",
+    "cluster": "mapsam.pipeline.executor_bench",
 }
 """Stage name -> module holding its benchmark."""
 

@@ -11,6 +11,7 @@ HELP = "voxel x SAM size x prompting matrix and ablations, then the report"
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.pipeline.config import RunConfig
+    from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.pipeline.experiment import ExperimentConfig
 
     p = sub.add_parser(
@@ -21,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run folder (shared with mapsam run; resumable)")
     add_arguments(p, ExperimentConfig)
     add_arguments(p, RunConfig, skip=("voxel_size", "strategy", "preset", "sam_size"))
+    add_arguments(p, ExecutorConfig)
     p.set_defaults(run=run)
 
 
@@ -29,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     from mapsam.config import from_args
     from mapsam.pipeline.config import RunConfig
+    from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.pipeline.experiment import ExperimentConfig, run_experiment
     from mapsam.report.build import write_report
 
@@ -37,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
         Path(args.out),
         from_args(RunConfig, args),
         from_args(ExperimentConfig, args),
+        from_args(ExecutorConfig, args),
     )
     html_path, md_path = write_report(args.out)
     print(f"report: {html_path} (and {md_path})")

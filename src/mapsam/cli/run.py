@@ -11,11 +11,13 @@ HELP = "segment -> integrate -> render -> refine -> evaluate, for each scene"
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.pipeline.config import RunConfig
+    from mapsam.pipeline.executor import ExecutorConfig
 
     p = sub.add_parser("run", help=HELP)
     p.add_argument("scenes", nargs="+", help="scene folders (ScanNet layout)")
     p.add_argument("--out", required=True, help="run folder (re-runs reuse and resume it)")
     add_arguments(p, RunConfig)
+    add_arguments(p, ExecutorConfig)
     p.add_argument(
         "--voxel",
         dest="voxel_size",
@@ -59,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.data.depth_check import check_scene_depth
     from mapsam.data.scannet import Scene
     from mapsam.pipeline.config import RunConfig
+    from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.pipeline.run import run_pipeline
 
     cfg = from_args(RunConfig, args)
@@ -67,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
         warning = check_scene_depth(scene)
         if warning:
             print(f"warning: {scene.root}: {warning}", file=sys.stderr)
-    result = run_pipeline([Path(s) for s in args.scenes], Path(args.out), cfg)
+    executor = from_args(ExecutorConfig, args)
+    result = run_pipeline([Path(s) for s in args.scenes], Path(args.out), cfg, executor)
     print_summary(result)
     print(f"run folder: {args.out} (metrics.json, config.json)")
     return 0

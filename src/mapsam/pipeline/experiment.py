@@ -13,19 +13,19 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from mapsam.camera import Size, format_size, parse_size
 from mapsam.config import option, to_dict
 from mapsam.data.scannet import Scene
-from mapsam.device import seed_everything
 from mapsam.io import write_json
 from mapsam.output_folder import owned_folder
 from mapsam.pipeline.config import RunConfig
+from mapsam.pipeline.executor import ExecutorConfig, execute
 from mapsam.pipeline.layout import RUN_KIND
-from mapsam.pipeline.run import Models, check_scenes, run_scene
+from mapsam.pipeline.run import Models, RunJob, check_scenes, run_scene
 from mapsam.progress import progress
 
 EXPERIMENT_FILE = "experiment.json"
@@ -115,17 +115,45 @@ def cell_config(base: RunConfig, cell: Cell, scene: Scene) -> RunConfig:
     return cfg
 
 
+@dataclass
+class ExperimentJob(RunJob):
+    """Every cell on one scene: one task, since the cells share the scene's stage folders and
+    SAM's embeddings of its images."""
+
+    plan: list[Cell] = field(default_factory=list)
+
+    def run(self, scene_dir: Path, models: Models) -> tuple[dict[str, Any], float]:
+        """The metrics of every cell by name, and the seconds they took."""
+        from mapsam.refinement import EmbeddingCache
+
+        start = time.perf_counter()
+        scene = Scene(scene_dir, size=self.cfg.frames.size, label_map=self.cfg.frames.label_map)
+        cache = EmbeddingCache(max_items=2 * len(scene) + 2)
+        per_cell = {}
+        for cell in progress(self.plan, f"{scene.name}: cells", unit="cell"):
+            cfg = cell_config(self.cfg, cell, scene)
+            m = run_scene(scene.root, self.run_root, cfg, models, cache)
+            m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
+            per_cell[cell.name] = m
+        return per_cell, time.perf_counter() - start
+
+
 def run_experiment(
-    scene_dirs: list[Path], run_root: Path, base: RunConfig, exp: ExperimentConfig
+    scene_dirs: list[Path],
+    run_root: Path,
+    base: RunConfig,
+    exp: ExperimentConfig,
+    executor: ExecutorConfig | None = None,
 ) -> dict[str, Any]:
     """Every cell on every scene; writes ``RUN/experiment.json`` (and updates it per scene)."""
-    from mapsam.refinement import EmbeddingCache
-
+    executor = (executor or ExecutorConfig()).validate()
     scenes = check_scenes([Path(d) for d in scene_dirs], base)
-    seed_everything(base.seed)
-    models = Models.load(base)
     run_root = Path(run_root)
     plan = cells(exp)
+    job = ExperimentJob(run_root, base, plan)
+    models = job.load_models()  # a bad path fails here, before any work (under Ray too)
+    if executor.executor == "ray":
+        models = None  # the workers load their own: free this copy (and its GPU memory)
     result: dict[str, Any] = {
         "scene_dirs": {s.name: str(s.root) for s in scenes},
         "config": to_dict(base),
@@ -144,16 +172,17 @@ def run_experiment(
         "scenes": {},
         "seconds": {},
     }
+    done: dict[int, tuple[dict[str, Any], float]] = {}
+
+    def record(i: int, scene_result: tuple[dict[str, Any], float]) -> None:
+        """Write what has finished, in the order the scenes were given (whatever finished
+        first), so that every executor writes the same file."""
+        done[i] = scene_result
+        order = sorted(done)
+        result["scenes"] = {scenes[k].name: done[k][0] for k in order}
+        result["seconds"] = {scenes[k].name: done[k][1] for k in order}
+        write_json(run_root / EXPERIMENT_FILE, result)
+
     with owned_folder(run_root, RUN_KIND, legacy_record=EXPERIMENT_FILE):
-        for scene in scenes:
-            start = time.perf_counter()
-            cache = EmbeddingCache(max_items=2 * len(scene) + 2)
-            per_cell = {}
-            for cell in progress(plan, f"{scene.name}: cells", unit="cell"):
-                m = run_scene(scene.root, run_root, cell_config(base, cell, scene), models, cache)
-                m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
-                per_cell[cell.name] = m
-            result["scenes"][scene.name] = per_cell
-            result["seconds"][scene.name] = time.perf_counter() - start
-            write_json(run_root / EXPERIMENT_FILE, result)
+        execute(job, [s.root for s in scenes], executor, models, record)
     return result

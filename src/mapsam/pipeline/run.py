@@ -23,9 +23,10 @@ from mapsam.io import file_sha256, read_json, write_json
 from mapsam.output_folder import owned_folder
 from mapsam.pipeline import stages
 from mapsam.pipeline.config import RunConfig
+from mapsam.pipeline.executor import ExecutorConfig, execute
 from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE, RUN_KIND, SceneRun
 from mapsam.pipeline.reused_labels import reused_labels
-from mapsam.pipeline.stage_dir import StageDir
+from mapsam.pipeline.stage_dir import StageDir, params_key
 from mapsam.refinement.config import preset_string
 
 
@@ -242,18 +243,43 @@ def start_record(run_root: Path, record: dict[str, Any]) -> None:
     write_json(config_path, record)
 
 
-def run_pipeline(scene_dirs: list[Path], run_root: Path, cfg: RunConfig) -> dict[str, Any]:
+@dataclass
+class RunJob:
+    """:func:`run_scene` on each scene of a run (see :mod:`mapsam.pipeline.executor`)."""
+
+    run_root: Path
+    cfg: RunConfig
+
+    def models_key(self) -> str:
+        net = self.cfg.network
+        return params_key({"network": to_dict(net), "sam": to_dict(self.cfg.sam)})
+
+    def load_models(self) -> Models:
+        seed_everything(self.cfg.seed)
+        return Models.load(self.cfg)
+
+    def run(self, scene_dir: Path, models: Models) -> dict[str, Any]:
+        return run_scene(Path(scene_dir), self.run_root, self.cfg, models)
+
+
+def run_pipeline(
+    scene_dirs: list[Path], run_root: Path, cfg: RunConfig, executor: ExecutorConfig | None = None
+) -> dict[str, Any]:
     """Run every scene; writes ``RUN/config.json`` first and ``RUN/metrics.json`` last.
 
-    The run folder is owned and locked (:mod:`mapsam.output_folder`) while the run writes."""
+    The run folder is owned and locked (:mod:`mapsam.output_folder`) while the run writes;
+    ``executor`` says where the scenes run (default: here, one after another)."""
+    executor = (executor or ExecutorConfig()).validate()
     check_scenes([Path(d) for d in scene_dirs], cfg)
-    seed_everything(cfg.seed)
-    models = Models.load(cfg)
+    job = RunJob(Path(run_root), cfg)
+    models = job.load_models()  # a bad path fails here, before any work (under Ray too)
+    if executor.executor == "ray":
+        models = None  # the workers load their own: free this copy (and its GPU memory)
     run_root = Path(run_root)
     with owned_folder(run_root, RUN_KIND, legacy_record=CONFIG_FILE):
         start_record(run_root, {"scenes": [str(d) for d in scene_dirs], **to_dict(cfg)})
         start = time.perf_counter()
-        per_scene = [run_scene(Path(d), run_root, cfg, models) for d in scene_dirs]
+        per_scene = execute(job, [Path(d) for d in scene_dirs], executor, models)
         result = {
             "summary": summarize(per_scene),
             "seconds": time.perf_counter() - start,
