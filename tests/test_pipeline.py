@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -326,3 +327,15 @@ def test_stage_commands_write_the_bytes_of_the_run_stages(tiny_inputs, clean_run
         ours, theirs = (json.loads((d / "records" / f"{i}.json").read_text()) for d in
                         (refined, out.refined(0.1, RefineConfig(), SIZE)))  # fmt: skip
         assert {**ours, "ms": None} == {**theirs, "ms": None}
+
+
+def test_the_ray_executor_without_ray_says_how_to_install_it(tiny_inputs, tmp_path, capsys,
+                                                             monkeypatch):  # fmt: skip
+    scene, ckpt = tiny_inputs
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as where it is missing
+    args = ["run", str(scene), "--checkpoint", str(ckpt), "--executor", "ray"]
+    assert main([*args, "--out", str(tmp_path / "run")]) == 2
+    assert (
+        "needs Ray, which is not installed: pip install -e '.[cluster]'" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "run").exists()
