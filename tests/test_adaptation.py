@@ -307,7 +307,7 @@ def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp
 def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_path, capsys):
     from mapsam.adaptation.sequence import MODEL_FILE
     from mapsam.segmentation.bn_domains import bn_state
-    from mapsam.segmentation.inference import Segmenter
+    from mapsam.segmentation.inference import Labeler
 
     scenes, source, labels_run, ckpt = inputs
     cfg = config(labels_run)
@@ -322,9 +322,9 @@ def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_pat
     # Scoring a target scene picks its statistics; "source" forces the model's own.
     scene = Scene(scenes[0], size=SIZE)
     rgb = np.stack([scene.read_rgb(i) for i in scene.frame_ids[:4]])
-    auto = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains)
-    plain = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
-    by_name = Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="target_0")
+    auto = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains)
+    plain = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
+    by_name = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="target_0")
     assert auto.domain_for(scene) == "target_0" and plain.domain_for(scene) == "source"
     assert torch.equal(auto.predict(rgb, scene).probs, by_name.predict(rgb).probs)
     assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
@@ -332,7 +332,7 @@ def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_pat
     assert rec["final"]["source_val"] is not None
     # An unknown domain is refused before any work, naming the known ones.
     with pytest.raises(InputError, match="no batch-norm statistics for domain 'kitchen'"):
-        Segmenter(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="kitchen")
+        Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="kitchen")
     args = ["segment", str(scenes[0]), "--checkpoint", str(tmp_path / "run" / MODEL_FILE),
             "--size", "64x48", "--out", str(tmp_path / "labels")]  # fmt: skip
     assert main([*args, "--bn-domain", "kitchen"]) == 2
@@ -353,3 +353,20 @@ def test_frozen_batch_norm_keeps_the_source_statistics(inputs, tmp_path):
     assert adapted.bn_domains == {}
     own, original = bn_state(adapted.model), bn_state(load_checkpoint(ckpt).model)
     assert all(torch.equal(own[k], original[k]) for k in own)
+
+
+def test_only_independent_labelling_is_spread_over_workers(inputs):
+    """Sequential scene k is labelled by the model adapted on the scenes before it: no parallel
+    labelling there; independent scenes are all labelled by the source model."""
+    from mapsam.adaptation.sequence import parallel_labelling
+    from mapsam.pipeline.executor import ExecutorConfig
+
+    _, _, labels_run, _ = inputs
+    ray = ExecutorConfig(executor="ray")
+    cfg = config(None)
+    with pytest.raises(InputError, match="--mode sequential labels each scene with the model"):
+        parallel_labelling(cfg, ray)
+    assert not parallel_labelling(cfg, ExecutorConfig())
+    cfg.mode = "independent"
+    assert parallel_labelling(cfg, ray)
+    assert not parallel_labelling(config(labels_run), ray), "--labels-from: nothing to label"
