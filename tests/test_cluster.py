@@ -122,15 +122,15 @@ class KilledOnce(RunJob):
     marker: Path = Path()
 
     def run(self, scene_dir, models):
-        import mapsam.refinement as refinement
+        import mapsam.refinement.overlap as refinement
         from mapsam.mapping import SemanticMap
-        from mapsam.segmentation.inference import Segmenter
+        from mapsam.segmentation.inference import Labeler
 
-        saved = (refinement.refine_image, Segmenter.predict, SemanticMap.integrate,
+        saved = (refinement.refine, Labeler.predict, SemanticMap.integrate,
                  SemanticMap.render)  # fmt: skip
         if not self.marker.exists():
             self.marker.touch()
-            real, calls = refinement.refine_image, []
+            real, calls = refinement.refine, []
 
             def killed_on_the_second_frame(*args, **kwargs):
                 calls.append(1)
@@ -138,17 +138,17 @@ class KilledOnce(RunJob):
                     os.kill(os.getpid(), signal.SIGKILL)
                 return real(*args, **kwargs)
 
-            refinement.refine_image = killed_on_the_second_frame
+            refinement.refine = killed_on_the_second_frame
         else:
 
             def recomputed(*args, **kwargs):
                 raise AssertionError("the retry recomputed a cached stage")
 
-            Segmenter.predict = SemanticMap.integrate = SemanticMap.render = recomputed
+            Labeler.predict = SemanticMap.integrate = SemanticMap.render = recomputed
         try:
             return super().run(scene_dir, models)
         finally:
-            (refinement.refine_image, Segmenter.predict, SemanticMap.integrate,
+            (refinement.refine, Labeler.predict, SemanticMap.integrate,
              SemanticMap.render) = saved  # fmt: skip
 
 
