@@ -11,6 +11,11 @@ from typing import Any
 from mapsam.report.figures import figure_png
 
 
+def next_run(earlier: list[dict[str, Any]]) -> int:
+    """The ``run`` number of a training run that goes on from the epochs ``earlier``."""
+    return 1 + max((e.get("run", 0) for e in earlier), default=-1)
+
+
 def training_curve(record: dict[str, Any]) -> bytes:
     """PNG of mIoU per epoch (head stage on cached features, then the whole network, then any
     warm restarts) and the training loss, from the record ``train-source`` writes
@@ -21,7 +26,7 @@ def training_curve(record: dict[str, Any]) -> bytes:
     import matplotlib.pyplot as plt
 
     earlier = record.get("earlier_history", [])
-    last = 1 + max((e.get("run", 0) for e in earlier), default=-1)
+    last = next_run(earlier)
     epochs = [{"stage": "whole network", **h} for h in earlier]
     epochs += [{**h, "stage": "head", "run": last} for h in record.get("head_history", [])]
     epochs += [{"stage": "whole network", **h, "run": last} for h in record["history"]]

@@ -33,7 +33,7 @@ from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_bytes, write_json
 from mapsam.progress import progress
-from mapsam.report.training import training_curve
+from mapsam.report.training import next_run, training_curve
 from mapsam.segmentation.checkpoint import (
     load_checkpoint,
     load_weights,
@@ -345,7 +345,7 @@ def earlier_epochs(init: Path, metrics: dict[str, Any]) -> list[dict[str, Any]]:
     path = summary_path(init)
     record = read_json(path, "training record") if path.is_file() else metrics
     chain = list(record.get("earlier_history", []))
-    run = 1 + max((e.get("run", 0) for e in chain), default=-1)
+    run = next_run(chain)
     chain += [{**h, "stage": "head", "run": run} for h in record.get("head_history", [])]
     return chain + [{**h, "run": run} for h in record.get("history", [])]
 
