@@ -5,7 +5,7 @@
 # adapted in the runs below. Every run scores the unadapted model too ("no adaptation").
 #   independent (the thesis code's protocol: each scene from the source model, no replay):
 #     refined labels with batch norm per domain (and, from the same training, adapted in one
-#     set) or frozen; pseudo-labels
+#     set) or frozen; pseudo-labels; refined with source frames replayed 1:1 (--mix 1)
 #   sequential (scene after scene with replay of earlier scenes and 10% of the source set):
 #     refined labels with batch norm per domain or adapted in one set; pseudo-labels
 # RUNS="name ..." runs only those (see ALL below); the report takes every finished run.
@@ -41,6 +41,7 @@ run() {  # NAME FLAGS...
 ALL=(
     "independent_refined|--mode independent --labels refined --bn domain|independent, refined, BN per domain"
     "independent_pseudo|--mode independent --labels pseudo --bn domain|independent, pseudo, BN per domain"
+    "independent_refined_source_replay|--mode independent --labels refined --bn domain --mix 1|independent + source replay 1:1, refined, BN per domain"
     "sequential_refined|--mode sequential --labels refined --bn domain|sequential + replay, refined, BN per domain"
     "independent_refined_bn_frozen|--mode independent --labels refined --bn frozen|independent, refined, BN frozen"
     "sequential_refined_bn_adapt|--mode sequential --labels refined --bn adapt|sequential + replay, refined, BN adapted"

@@ -98,7 +98,7 @@ def config(labels_run: Path, **replay) -> AdaptConfig:
         labels="refined",
         labels_from=labels_run,
         size=SIZE,
-        train=TrainConfig(epochs=2, batch_size=2, lr=1e-3, device="cpu"),
+        train=TrainConfig(epochs=2, batch_size=4, lr=1e-3, device="cpu"),
         replay=ReplayConfig(replay=4, source_fraction=0.5, **replay),
     )
 
@@ -196,6 +196,8 @@ def test_bad_input_is_a_clear_error(inputs, tmp_path):
         adapt_sequence([few], ckpt, tmp_path / "run", cfg)
     with pytest.raises(InputError, match="target_0's pipeline metrics not found"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run2", config(tmp_path / "nowhere"))
+    with pytest.raises(InputError, match="use --batch-size >= 6 or a smaller --mix"):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "run5", config(labels_run, mix=2.0))
     with pytest.raises(InputError, match="need replay >= 0"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run4", config(labels_run, mix=-1.0))
     with pytest.raises(InputError, match="checkpoint file not found"):
@@ -206,7 +208,7 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     scenes, source, labels_run, ckpt = inputs
     args = [
         "adapt", *map(str, scenes), "--checkpoint", str(ckpt), "--out", str(tmp_path / "run"),
-        "--labels-from", str(labels_run), "--size", "64x48", "--epochs", "1", "--batch-size", "2",
+        "--labels-from", str(labels_run), "--size", "64x48", "--epochs", "1", "--batch-size", "4",
         "--device", "cpu", "--replay", "4",
         "--source-scenes", str(source), "--source-val", str(source),
     ]  # fmt: skip
@@ -370,3 +372,69 @@ def test_only_independent_labelling_is_spread_over_workers(inputs):
     cfg.mode = "independent"
     assert parallel_labelling(cfg, ray)
     assert not parallel_labelling(config(labels_run), ray), "--labels-from: nothing to label"
+
+
+def test_routed_batch_norm_normalises_replay_frames_by_their_own_statistics():
+    """A replay frame is normalised by its domain's stored statistics, which stay as they are;
+    only the trained domain's frames move its running statistics; the loss is the batch's."""
+    from mapsam.segmentation.bn_domains import BNRouting, bn_state
+    from mapsam.segmentation.train import train_step
+
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(
+        torch.nn.Conv2d(3, 4, 1), torch.nn.BatchNorm2d(4), torch.nn.Conv2d(4, 3, 1)
+    )
+    other = {k: v + 5 for k, v in bn_state(model).items()}  # another domain's statistics
+    kept = {k: v.clone() for k, v in other.items()}
+    start = {k: v.clone() for k, v in model.state_dict().items()}
+    x = torch.randn(5, 3, 6, 6)
+    x[3:] += 10  # the replay frames: another domain entirely
+    y = torch.randint(0, 3, (5, 6, 6))
+    routing = BNRouting((None, None, None, other, other))
+    trained, stored = routing.groups([0, 1, 2, 3, 4])
+    assert trained == [0, 1, 2] and len(stored) == 1 and stored[0][1] == [3, 4]
+    lone, rest = BNRouting((None, other, other)).groups([0, 1, 2])
+    assert lone == [] and [p for _, p in rest] == [[0], [1, 2]], "one own frame: running stats"
+
+    opt = torch.optim.SGD(model.parameters(), lr=0.0)
+    model.train()
+    loss = train_step(model, opt, x, y, None, routing.parts(model, [0, 1, 2, 3, 4]))
+    assert all(m.training for m in model.modules()), "modes restored"
+    assert all(torch.equal(v, kept[k]) for k, v in other.items()), "stored: unchanged"
+    # The running statistics moved by the trained frames alone, as a batch of those three gives.
+    alone = torch.nn.Sequential(*[type(m)(*_args(m)) for m in model])
+    alone.load_state_dict(start)
+    alone.train()
+    alone(x[:3])
+    assert torch.allclose(model[1].running_mean, alone[1].running_mean)
+    assert torch.allclose(model[1].running_var, alone[1].running_var)
+    # The loss is the whole batch's mean: the replay part under the other domain's statistics.
+    model.load_state_dict(start)
+    with torch.no_grad():
+        own = model(x[:3])
+        model.eval()
+        model[1].running_mean.copy_(other["1.running_mean"])
+        model[1].running_var.copy_(other["1.running_var"])
+        replay = model(x[3:])
+    want = torch.nn.functional.cross_entropy(torch.cat([own, replay]), y)
+    assert loss == pytest.approx(want.item(), rel=1e-5)
+
+
+def _args(m: torch.nn.Module) -> tuple:
+    if isinstance(m, torch.nn.Conv2d):
+        return (m.in_channels, m.out_channels, m.kernel_size)
+    return (m.num_features,)
+
+
+def test_independent_mode_with_mix_replays_source_frames_only(inputs, tmp_path):
+    from mapsam.adaptation.sequence import MODELS_DIR
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run, mix=1.0)
+    cfg.mode = "independent"
+    both = adapt_sequence(scenes, ckpt, tmp_path / "both", cfg, [source], [source])
+    assert [s["replay_frames"] for s in both["steps"]] == [5, 5], "source only, no earlier scene"
+    adapt_sequence(scenes[1:], ckpt, tmp_path / "alone", cfg, [source], [source])
+    second = load_checkpoint(tmp_path / "both" / MODELS_DIR / "target_1.pt")
+    only = load_checkpoint(tmp_path / "alone" / MODELS_DIR / "target_1.pt")
+    assert _same_weights(second.model.state_dict(), only.model.state_dict())

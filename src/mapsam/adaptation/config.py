@@ -41,12 +41,15 @@ class ReplayConfig:
     source_fraction: float = option(
         0.1, "share of the source training frames added to the replay pool (0 = none)"
     )
-    mix: float = option(
-        1.0, "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay)"
+    mix: float | None = option(
+        None,
+        "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay; "
+        "default: the mode's, 1 when sequential, 0 when independent as in the thesis code, "
+        "which given there replays source frames only)",
     )
 
     def validate(self) -> ReplayConfig:
-        if self.replay < 0 or self.mix < 0 or not 0 <= self.source_fraction <= 1:
+        if self.replay < 0 or (self.mix or 0) < 0 or not 0 <= self.source_fraction <= 1:
             raise InputError(
                 f"replay {self.replay}, mix {self.mix}, source fraction {self.source_fraction}: "
                 "need replay >= 0, mix >= 0 and a source fraction in [0, 1]"
@@ -61,7 +64,8 @@ class AdaptConfig:
     mode: AdaptMode = option(
         "sequential",
         "sequential: each scene starts from the weights adapted so far, with replay; "
-        "independent: each scene from the source checkpoint, no replay (the thesis code)",
+        "independent: each scene from the source checkpoint, no replay unless --mix is given (the "
+        "thesis code)",
     )
     bn: BNMode = option(
         "domain",
@@ -85,6 +89,12 @@ class AdaptConfig:
     train: TrainConfig = field(default_factory=_adapt_train)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+
+    def replay_mix(self) -> float:
+        """Replay frames per scene frame: the one given, else the mode's default."""
+        if self.replay.mix is not None:
+            return self.replay.mix
+        return 1.0 if self.mode == "sequential" else 0.0
 
 
 @dataclass

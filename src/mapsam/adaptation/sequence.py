@@ -13,6 +13,7 @@ it stopped and ends with the same weights.
 from __future__ import annotations
 
 import dataclasses
+import math
 import statistics
 import sys
 import time
@@ -40,6 +41,8 @@ from mapsam.pipeline.layout import METRICS_FILE as PIPELINE_METRICS
 from mapsam.pipeline.layout import SceneRun
 from mapsam.pipeline.stage_dir import is_complete
 from mapsam.segmentation.bn_domains import (
+    SOURCE,
+    BNRouting,
     BNState,
     apply_bn_state,
     bn_state,
@@ -281,6 +284,25 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def replay_routing(
+    n_current: int,
+    pool: Sequence[LabelledFrame],
+    source: set[LabelledFrame],
+    domain: str,
+    stored: dict[str, BNState],
+) -> BNRouting:
+    """Batch norm per frame of the scene's training set (its ``n_current`` frames, then the
+    replay ``pool``): the trained ``domain``'s batch statistics for its own frames, the
+    ``stored`` statistics of their domain for the others (``source`` frames: the source's; a
+    domain not adapted yet: the source's too)."""
+
+    def state(frame: LabelledFrame) -> BNState | None:
+        own = SOURCE if frame in source else scene_domain(frame.scene)
+        return None if own == domain else stored.get(own, stored[SOURCE])
+
+    return BNRouting((None,) * n_current + tuple(state(f) for f in pool))
+
+
 def parallel_labelling(cfg: AdaptConfig, executor: ExecutorConfig) -> bool:
     """Whether the scenes are labelled up front by ``executor`` (Ray), not one by one here.
 
@@ -342,7 +364,15 @@ def adapt_sequence(
     source_bn = bn_state(model)
     domain_bn: dict[str, BNState] = {}
     train_cfg = dataclasses.replace(cfg.train, freeze_bn=cfg.bn == "frozen")
-    replay_cfg = cfg.replay if cfg.mode == "sequential" else dataclasses.replace(cfg.replay, mix=0)
+    replay_cfg = dataclasses.replace(cfg.replay, mix=cfg.replay_mix())
+    own_per_batch = train_cfg.batch_size / (1 + replay_cfg.mix)
+    if cfg.bn == "domain" and replay_cfg.mix > 0 and own_per_batch < 2:
+        raise InputError(
+            f"--bn domain with replay: batches of {train_cfg.batch_size} at --mix "
+            f"{replay_cfg.mix:g} hold {own_per_batch:.1f} of the scene's own frames, and batch "
+            "norm needs 2 of them to adapt the scene's statistics; use --batch-size "
+            f">= {math.ceil(2 * (1 + replay_cfg.mix))} or a smaller --mix"
+        )
     source_train = recorded_scenes(source_train, ckpt.config, "scenes")
     source_val = recorded_scenes(source_val, ckpt.config, "val_scenes")
     sources = [read(d) for d in source_train]
@@ -393,7 +423,7 @@ def adapt_sequence(
                 f"{train_cfg.batch_size} (the batch size)"
             )
         current = scene_frames(scene, split.train, label_dir)
-        pool = replay_pool(earlier, source_frames, replay_cfg)
+        pool = replay_pool(earlier if cfg.mode == "sequential" else [], source_frames, replay_cfg)
         dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed)
         # Independent scenes train as if each came first: same order as adapting it alone.
         order_seed = k if cfg.mode == "sequential" else 0
@@ -409,8 +439,19 @@ def adapt_sequence(
             "init": str(weights.resolve()),
             "replay_frames": len(pool),
         }
+        routing = None
+        if cfg.bn == "domain" and pool:  # replay frames keep their own domain's statistics
+            stored = {SOURCE: source_bn, **domain_bn}
+            routing = replay_routing(len(current), pool, set(source_frames), domain, stored)
         result = fit(
-            model, dataset, train_cfg, ckpt.backbone, target, plan=plan, run_config=run_record
+            model,
+            dataset,
+            train_cfg,
+            ckpt.backbone,
+            target,
+            plan=plan,
+            run_config=run_record,
+            routing=routing,
         )
         adapted_bn = None
         if cfg.bn == "domain":  # keep the domain's statistics, give the model back the source's

@@ -12,8 +12,10 @@ applies the set of the scene it processes.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from dataclasses import dataclass
+from functools import partial
 
 import torch
 from torch import nn
@@ -86,3 +88,66 @@ def pick_domain(
     """The statistics :func:`resolve_domain` names; None for the model's own."""
     name = resolve_domain(domains, wanted, scene)
     return None if name == SOURCE else domains[name]
+
+
+def bn_layers(model: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
+    """The batch-norm layers of ``model``."""
+    return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+
+
+@dataclass(frozen=True)
+class BNRouting:
+    """Which training frames of a mixed batch another domain's statistics normalise.
+
+    Replay mixes frames of other domains (the source set, earlier rooms) into a scene's
+    batches. Normalised by batch statistics, they would pull the scene's statistics towards a
+    mixture and train the weights under a normalisation that inference never uses (it applies
+    one domain's set to one scene). Routed, a replay frame is normalised by its own domain's
+    stored statistics (batch norm in eval mode, nothing updated) and the scene's frames by
+    their batch statistics, which alone update the scene's set: domain-specific batch norm
+    (after Chang et al., "Domain-Specific Batch Normalization for Unsupervised Domain
+    Adaptation"), with shared affine weights."""
+
+    states: tuple[BNState | None, ...]
+    """Per training-set index: None = the domain being trained, else the statistics to use."""
+
+    def groups(
+        self, indices: Sequence[int]
+    ) -> tuple[list[int], list[tuple[BNState | None, list[int]]]]:
+        """The batch positions of ``indices`` normalised by batch statistics (the trained
+        domain's frames), and the others by the stored statistics that normalise them (None:
+        the trained domain's running ones, for a lone frame of it: batch norm cannot take a
+        batch of one)."""
+        own = [p for p, i in enumerate(indices) if self.states[i] is None]
+        trained = own if len(own) > 1 else []
+        stored: dict[int, tuple[BNState | None, list[int]]] = {}
+        for p, i in enumerate(indices):
+            if p not in trained:
+                state = self.states[i]
+                stored.setdefault(id(state), (state, []))[1].append(p)
+        return trained, list(stored.values())
+
+    def parts(
+        self, model: nn.Module, indices: Sequence[int]
+    ) -> list[tuple[list[int], Callable[[], AbstractContextManager]]]:
+        """The batch's groups for :func:`mapsam.segmentation.train.train_step`, each with the
+        context that normalises it."""
+        trained, stored = self.groups(indices)
+        out = [(trained, nullcontext)] if trained else []
+        return out + [(pos, partial(normalised_by, model, state)) for state, pos in stored]
+
+
+@contextmanager
+def normalised_by(model: nn.Module, state: Mapping[str, torch.Tensor] | None) -> Iterator[None]:
+    """Batch norm in eval mode with ``state`` (None: the model's own running statistics) inside
+    the block; statistics and modes restored after, nothing updated."""
+    layers = bn_layers(model)
+    modes = [m.training for m in layers]
+    for m in layers:
+        m.eval()
+    try:
+        with using_bn(model, state):
+            yield
+    finally:
+        for m, mode in zip(layers, modes, strict=True):
+            m.train(mode)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json, write_bytes, write_json
 from mapsam.progress import progress
 from mapsam.report.training import next_run, training_curve
+from mapsam.segmentation.bn_domains import BNRouting, bn_layers
 from mapsam.segmentation.checkpoint import (
     load_checkpoint,
     load_weights,
@@ -108,9 +110,8 @@ def train_mode(model: nn.Module, cfg: TrainConfig) -> None:
     4 frames from one room would otherwise pull the running statistics to that room."""
     model.train()
     if cfg.freeze_bn:
-        for m in model.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                m.eval()
+        for m in bn_layers(model):
+            m.eval()
 
 
 def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
@@ -135,17 +136,39 @@ def train_step(
     inputs: torch.Tensor,
     targets: torch.Tensor,
     weights: torch.Tensor | None,
+    parts: Sequence[tuple[list[int], Callable[[], AbstractContextManager]]] | None = None,
 ) -> float | None:
     """One optimizer step of (weighted) cross entropy, unknown pixels ignored, on logits
-    upsampled to the targets; None, and no step, when no pixel of the batch is labelled."""
-    if not (targets != IGNORE_INDEX).any():
+    upsampled to the targets; None, and no step, when no pixel of the batch is labelled.
+
+    ``parts`` forwards the batch in groups, each inside its own context (how
+    :class:`mapsam.segmentation.bn_domains.BNRouting` normalises replay frames by their own
+    domain's statistics); the loss is still the whole batch's mean."""
+    valid = targets != IGNORE_INDEX
+    if not valid.any():
         return None
-    out = upsample(forward(inputs), targets.shape[-2:])
-    loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
+    if parts is None:
+        out = upsample(forward(inputs), targets.shape[-2:])
+        loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
+        loss.backward()
+        optimizer.step()
+        return loss.item()
+    norm = weights[targets[valid]].sum() if weights is not None else valid.sum()
+    total = 0.0
+    for positions, context in parts:
+        part = targets[positions]
+        if not (part != IGNORE_INDEX).any():
+            continue
+        with context():  # backward inside: the context's statistics are autograd's inputs
+            out = upsample(forward(inputs[positions]), part.shape[-2:])
+            loss = F.cross_entropy(
+                out, part, weight=weights, ignore_index=IGNORE_INDEX, reduction="sum"
+            )
+            (loss / norm).backward()
+        total += loss.item() / float(norm)
     optimizer.step()
-    return loss.item()
+    return total
 
 
 def summary_path(checkpoint: Path) -> Path:
@@ -166,6 +189,7 @@ def fit(
     save_half: bool = False,
     logits: Callable[[torch.Tensor], torch.Tensor] | None = None,
     evaluators: dict[str, Evaluator] | None = None,
+    routing: BNRouting | None = None,
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.epochs``, checkpointing after every epoch.
 
@@ -178,7 +202,8 @@ def fit(
     ``logits`` maps a batch of the dataset's inputs to logits (default: the whole model on
     images; the cached-features stage passes the head on encoder features); logits smaller
     than the targets are upsampled as DeepLabV3 does. ``evaluators`` add per-epoch scores
-    (e.g. ``train``) beside ``val``, the network on ``val_samples``.
+    (e.g. ``train``) beside ``val``, the network on ``val_samples``. ``routing`` normalises
+    the frames it names by other domains' batch-norm statistics (see :class:`BNRouting`).
     """
     if cfg.batch_size < 2:
         raise InputError(f"batch size {cfg.batch_size}: needs >= 2 (batch norm in the ASPP head)")
@@ -236,14 +261,18 @@ def fit(
     for epoch in range(start_epoch, cfg.epochs):
         start = time.perf_counter()
         train_set.set_epoch(epoch)
-        loader = DataLoader(
-            train_set, batch_sampler=_batches(plan(epoch), cfg.batch_size), num_workers=cfg.workers
-        )
+        batches = _batches(plan(epoch), cfg.batch_size)
+        loader = DataLoader(train_set, batch_sampler=batches, num_workers=cfg.workers)
         train_mode(model, cfg)
         losses = []
         desc = f"train epoch {epoch + 1}/{cfg.epochs}"
-        for images, targets in progress(loader, desc, total=len(loader), unit="step"):
-            loss = train_step(forward, optimizer, images.to(device), targets.to(device), weights)
+        for indices, (images, targets) in zip(
+            batches, progress(loader, desc, total=len(loader), unit="step"), strict=True
+        ):
+            parts = routing.parts(model, indices) if routing is not None else None
+            loss = train_step(
+                forward, optimizer, images.to(device), targets.to(device), weights, parts
+            )
             scheduler.step()
             if loss is not None:
                 losses.append(loss)
