@@ -350,9 +350,12 @@ def test_low_predicted_iou_masks_are_rejected_and_the_pseudo_label_kept():
     chair_big[17:27, 4:16] = True  # SAM bleeds the chair onto the floor, with a low score
     table = {WALL: lab == WALL, FLOOR: lab == FLOOR, CHAIR: chair_big}
     scores = {WALL: 0.95, FLOOR: 0.95, CHAIR: 0.4}
-    plain, _ = run(lab, scripted(table, scores), preset="erd")
+    # guard off: the floor's own mask covers the bleed, and the guard would hold it back too
+    plain, _ = run(lab, scripted(table, scores), preset="erd", guard_share=None)
     assert (plain.labels[17:27, 4:16] == CHAIR).all()
-    strict, _ = run(lab, scripted(table, scores), preset="erd", min_predicted_iou=0.5)
+    strict, _ = run(
+        lab, scripted(table, scores), preset="erd", min_predicted_iou=0.5, guard_share=None
+    )
     np.testing.assert_array_equal(strict.labels, lab)
     rec = strict.record()["prompts"]
     assert [p["rejected"] is not None for p in rec] == [False, False, True]
@@ -402,6 +405,43 @@ def test_guard_keeps_an_object_whose_own_mask_took_a_neighbours_label():
     pairs = zip(guarded.decisions, guarded.plans, strict=True)
     shelf = next(d for d, p in pairs if p.label == SHELF)
     assert shelf.label == BOOKS and shelf.held_back == 200
+
+
+def test_guard_keeps_a_strip_that_the_objects_own_mask_covers():
+    lab = np.full((40, 40), WALL, np.uint8)
+    lab[5:35, 10:20] = SHELF  # 300 px; its side panel, columns 18-19, is 60 px: a fifth
+    lab[5:35, 22:28] = DOOR
+    strip = np.zeros(lab.shape, bool)
+    strip[5:35, 18:20] = True
+    door_mask = (lab == DOOR) | strip  # 240 px < the shelf's 300: painted later, it wins
+    table = {WALL: lab == WALL, SHELF: lab == SHELF, DOOR: door_mask}
+    plain, _ = run(lab, scripted(table), preset="erd", guard_share=None)
+    assert (plain.labels[strip] == DOOR).all(), "unguarded, the panel turns to door"
+    # a fifth of the shelf is within guard_share: only the shelf's own mask, which covers the
+    # strip, keeps the door mask off it
+    guarded, _ = run(lab, scripted(table), preset="erd", guard_share=0.25)
+    np.testing.assert_array_equal(guarded.labels, lab)
+    door = next(d for d in guarded.decisions if d.label == DOOR)
+    assert door.held_back == 60
+
+
+def test_guard_lets_a_mask_that_took_a_neighbours_label_move_no_border():
+    lab = np.full((40, 40), WALL, np.uint8)
+    lab[10:30, 5:15] = SHELF  # 200 px
+    lab[10:30, 15:30] = BOOKS  # 300 px
+    lab[5:35, 30:38] = DOOR  # 240 px
+    strip = np.zeros(lab.shape, bool)
+    strip[5:35, 30:32] = True  # a quarter of the door, which the door's own mask misses
+    shelf_mask = (lab == SHELF) | (lab == BOOKS) | strip  # labelled books, by majority
+    door_mask = (lab == DOOR) & ~strip
+    table = {WALL: lab == WALL, SHELF: shelf_mask, BOOKS: lab == BOOKS, DOOR: door_mask}
+    plain, _ = run(lab, scripted(table), preset="erd", guard_share=None)
+    assert (plain.labels[strip] == BOOKS).all(), "unguarded, the strip turns to books"
+    guarded, _ = run(lab, scripted(table), preset="erd", guard_share=0.25)
+    np.testing.assert_array_equal(guarded.labels, lab)
+    pairs = zip(guarded.decisions, guarded.plans, strict=True)
+    shelf = next(d for d, p in pairs if p.label == SHELF)
+    assert shelf.label == BOOKS and shelf.held_back == 200 + 60
 
 
 def test_guard_still_lets_masks_fix_wrong_blobs_and_moved_borders():

@@ -142,7 +142,7 @@ class RefineConfig:
         None, "with a map confidence: SAM may change only pixels below this confidence"
     )
     guard_share: float | None = option(
-        0.25,
+        0.5,
         "guard: a mask may repaint at most this share of another class's pseudo-label "
         "component, unless it swallows it (see guard_whole, guard_minor; none: off)",
     )

@@ -4,8 +4,10 @@ Refining near-correct labels can make them worse, in ways seen on real and gener
 a large background mask, painted first, runs over part of a thin object that the object's own
 mask (painted later, so winning where they overlap) covers only in part; a mask prompted by
 one object takes the majority label of a neighbour it also covers (a bookshelf mask labelled
-books, a blinds mask labelled window) and repaints the object; and a large mask that covers a
-small object whole repaints it. The pseudo-label alone cannot tell these from corrections, so
+books, a blinds mask labelled window) and repaints the object; a large mask that covers a
+small object whole repaints it; and a neighbour's mask that leaks a little onto a thin object
+(a door mask over the bookshelf's side panel) repaints a strip of it, which is a small share of
+the object but all of the panel. The pseudo-label alone cannot tell these from corrections, so
 the guard lets a mask labelled L repaint a pseudo-label component of another class only where
 that is plainly a correction:
 
@@ -15,9 +17,19 @@ that is plainly a correction:
   mask's object is. A component whose own prompt's mask did not swallow it (SAM, asked about
   it, kept it as an object of its own or as a large part of another) is never swallowed.
 
-Otherwise the mask keeps off the component's pixels, which other masks may paint or the fill
-labels as if no mask covered them. Components are the ones calculated prompting aims at (the
-class's pixels, grouped by the dilation), for either strategy.
+Two limits on border moves, since a border move is only plain where SAM does not contradict it:
+
+- a border moves only off the pixels that the component's own prompt's mask leaves out. Where
+  that mask covers a pixel, SAM, asked about the component, took the pixel into its object; a
+  second mask claiming it disagrees with that answer, and the pseudo-label settles it. Masks of
+  direct-assign classes are no such answer (they take their class whatever they cover).
+- a mask that took another label than its prompt's class moves no border at all: SAM's object
+  under the prompt is mostly a neighbour, so which object it outlines is unclear.
+
+Otherwise the mask keeps off those pixels, which other masks may paint or the fill labels as
+if no mask covered them. Components are the ones calculated prompting aims at (the class's
+pixels, grouped by the dilation), for either strategy; grid prompts aim at none, so for them
+only the share and swallow rules apply.
 """
 
 from __future__ import annotations
@@ -42,10 +54,16 @@ class ComponentIndex:
         self.areas = np.array([c.area for c in comps], np.int64)
         self.swallowable = np.ones(len(comps), bool)
         """False for components their own prompt's mask kept as an object (see the module)."""
+        self.claimed = np.zeros(pseudo.shape, bool)
+        """Pixels that their own component's prompt's mask covers: no border moves over them."""
 
     def id_of(self, comp: Component) -> int:
         xs, ys = comp.coordinates()
         return int(self.ids[ys[0], xs[0]])
+
+    def claim(self, comp: Component, mask: np.ndarray) -> None:
+        """Record that ``mask``, prompted by ``comp``, covers these of its pixels."""
+        self.claimed[comp.window] |= comp.pixels & mask[comp.window]
 
     def coverage(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per component: the share of it under ``mask``, and its share of ``mask``'s pixels."""
@@ -56,15 +74,21 @@ class ComponentIndex:
         """Per component: whether ``mask`` covers it whole as a minor part of the mask."""
         return _swallowed(*self.coverage(mask), cfg)
 
-    def held_back(self, mask: np.ndarray, label: int, cfg: RefineConfig) -> np.ndarray:
-        """The pixels of ``mask`` in the other-class components it may not repaint."""
+    def held_back(
+        self, mask: np.ndarray, label: int, cfg: RefineConfig, moves_borders: bool = True
+    ) -> np.ndarray:
+        """The pixels of ``mask`` in other-class components that it may not repaint: those of
+        components it neither swallows nor moves a border of, and claimed ones of the latter."""
         of_component, of_mask = self.coverage(mask)
-        border = of_component <= cfg.guard_share
+        other = self.labels != label
         swallowed = _swallowed(of_component, of_mask, cfg) & self.swallowable
-        guarded = ~border & ~swallowed & (self.labels != label)
+        border = (of_component <= cfg.guard_share) & other & ~swallowed & moves_borders
+        guarded = ~border & ~swallowed & other
+        ids = self.ids[mask] + 1  # 0: no component
+        in_guarded = np.concatenate([[False], guarded])[ids]
+        in_border = np.concatenate([[False], border])[ids]
         held = np.zeros_like(mask)
-        if guarded.any():
-            held[mask] = np.concatenate([[False], guarded])[self.ids[mask] + 1]
+        held[mask] = in_guarded | (in_border & self.claimed[mask])
         return held
 
 
@@ -90,11 +114,13 @@ def guard_masks(
             k = index.id_of(plan.component)
             own = decision.label == plan.label
             index.swallowable[k] = not own and bool(index.swallowed(mask, cfg)[k])
+            index.claim(plan.component, mask)
     out = masks
-    for i, decision in enumerate(decisions):
+    for i, (decision, plan) in enumerate(zip(decisions, plans, strict=True)):
         if not decision.painted:
             continue
-        held = index.held_back(masks[i], decision.label, cfg)
+        took_other = plan.component is not None and not plan.direct and decision.label != plan.label
+        held = index.held_back(masks[i], decision.label, cfg, moves_borders=not took_other)
         decision.held_back = int(np.count_nonzero(held))
         if decision.held_back:
             if out is masks:
