@@ -377,6 +377,7 @@ def adapt_sequence(
     source_val = recorded_scenes(source_val, ckpt.config, "val_scenes")
     sources = [read(d) for d in source_train]
     source_frames = [f for s in sources for f in scene_frames(s, select_frames(s).valid)]
+    source_set = set(source_frames)  # which replay frames the source statistics normalise
     source_val_frames = [f for s in (read(d) for d in source_val) for f in scene_frames(s)]
     labeller = SceneLabeller(root, cfg, device) if cfg.labels_from is None else None
     label_dirs = None
@@ -442,7 +443,7 @@ def adapt_sequence(
         routing = None
         if cfg.bn == "domain" and pool:  # replay frames keep their own domain's statistics
             stored = {SOURCE: source_bn, **domain_bn}
-            routing = replay_routing(len(current), pool, set(source_frames), domain, stored)
+            routing = replay_routing(len(current), pool, source_set, domain, stored)
         result = fit(
             model,
             dataset,
