@@ -3,9 +3,11 @@
 # twice each), FRAMES frames each, labelled once by the source model through the pipeline (every
 # EVERY-th frame rendered and refined: >= 150 training frames per scene with the defaults), then
 # adapted in the runs below. Every run scores the unadapted model too ("no adaptation").
-#   independent (the thesis code's protocol: each scene from the source model, no replay):
-#     refined labels with batch norm per domain (and, from the same training, adapted in one
-#     set) or frozen; pseudo-labels; refined with source frames replayed 1:1 (--mix 1)
+#   independent (the thesis code's protocol: each scene from the source model, no replay; the
+#     network kept half-way between the source and the trained weights, --merge 0.5, and the
+#     trained weights scored beside it): refined labels with batch norm per domain (and, from
+#     the same training, adapted in one set) or frozen; pseudo-labels; refined with source
+#     frames replayed 1:1 (--mix 1)
 #   sequential (scene after scene with replay of earlier scenes and 10% of the source set):
 #     refined labels with batch norm per domain or adapted in one set; pseudo-labels
 # RUNS="name ..." runs only those (see ALL below); the report takes every finished run.
@@ -39,11 +41,11 @@ run() {  # NAME FLAGS...
 # name|flags|label in the table. The independent BN-per-domain run also scores the source with
 # the adapted statistics: the same training as --bn adapt, so that run is not repeated.
 ALL=(
-    "independent_refined|--mode independent --labels refined --bn domain|independent, refined, BN per domain"
-    "independent_pseudo|--mode independent --labels pseudo --bn domain|independent, pseudo, BN per domain"
-    "independent_refined_source_replay|--mode independent --labels refined --bn domain --mix 1|independent + source replay 1:1, refined, BN per domain"
+    "independent_refined|--mode independent --labels refined --bn domain|independent, refined, BN per domain, merged 0.5"
+    "independent_pseudo|--mode independent --labels pseudo --bn domain|independent, pseudo, BN per domain, merged 0.5"
+    "independent_refined_source_replay|--mode independent --labels refined --bn domain --mix 1|independent + source replay 1:1, refined, BN per domain, merged 0.5"
     "sequential_refined|--mode sequential --labels refined --bn domain|sequential + replay, refined, BN per domain"
-    "independent_refined_bn_frozen|--mode independent --labels refined --bn frozen|independent, refined, BN frozen"
+    "independent_refined_bn_frozen|--mode independent --labels refined --bn frozen|independent, refined, BN frozen, merged 0.5"
     "sequential_refined_bn_adapt|--mode sequential --labels refined --bn adapt|sequential + replay, refined, BN adapted"
     "sequential_pseudo|--mode sequential --labels pseudo --bn domain|sequential + replay, pseudo, BN per domain"
 )

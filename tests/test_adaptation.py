@@ -438,3 +438,48 @@ def test_independent_mode_with_mix_replays_source_frames_only(inputs, tmp_path):
     second = load_checkpoint(tmp_path / "both" / MODELS_DIR / "target_1.pt")
     only = load_checkpoint(tmp_path / "alone" / MODELS_DIR / "target_1.pt")
     assert _same_weights(second.model.state_dict(), only.model.state_dict())
+
+
+def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp_path):
+    from mapsam.adaptation.sequence import MODELS_DIR, trained_end
+    from mapsam.report.adaptation import adaptation_table
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run)
+    cfg.mode = "independent"
+    rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "half", cfg, [source], [source])
+    step = rec["steps"][0]
+    assert step["merge"] == 0.5, "the independent mode's default share"
+    start = load_checkpoint(ckpt).model.state_dict()
+    trained = load_checkpoint(tmp_path / "half" / step["checkpoint"]).model.state_dict()
+    kept = load_checkpoint(tmp_path / "half" / MODELS_DIR / "target_0.pt")
+    domain = kept.bn_domains["target_0"]
+    for k, v in kept.model.state_dict().items():
+        if not v.is_floating_point():
+            continue
+        if k in domain:  # the model's own statistics stay the source's; the scene's are merged
+            assert torch.equal(v, start[k])
+            v = domain[k]
+        assert torch.allclose(v, (start[k] + trained[k]) / 2, atol=1e-6), k
+    assert not torch.allclose(trained["classifier.4.weight"], start["classifier.4.weight"])
+    # The trained end is scored too: what the same run kept whole (--merge 1) scores.
+    cfg.merge = 1.0
+    whole = adapt_sequence(scenes[:1], ckpt, tmp_path / "whole", cfg, [source], [source])
+    assert whole["steps"][0]["trained"] is None
+    assert step["trained"]["after"] == pytest.approx(whole["steps"][0]["after"])
+    assert step["trained"]["source_val_after"] == pytest.approx(
+        whole["steps"][0]["source_val_after"]
+    )
+    assert rec["summary"]["mean_gain_trained"] == pytest.approx(whole["summary"]["mean_gain"])
+    kept_whole = trained_end(rec)
+    assert kept_whole["summary"]["mean_gain"] == pytest.approx(whole["summary"]["mean_gain"])
+    assert kept_whole["summary"]["source_val_change"] == pytest.approx(
+        whole["summary"]["source_val_change"]
+    )
+    assert trained_end(whole) is None
+    table = adaptation_table({"half": rec}).splitlines()
+    names = [r.split(" | ")[0] for r in table[2:]]
+    assert names == ["| half", "| half: trained weights, not merged"]
+    cfg.merge = 1.5
+    with pytest.raises(InputError, match="must be in"):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "bad", cfg, [source], [source])

@@ -3,7 +3,9 @@
 Defaults are the published ones: the thesis code's fine-tuning (Adam 1e-5, batch 4, 10 epochs,
 no schedule, no weight decay) and, for the sequential mode, Liu et al.'s replay (a buffer of 100
 frames spread evenly over earlier scenes plus 10% of the source set, mixed 1:1 with the current
-scene's frames), with source training's augmentation.
+scene's frames), with source training's augmentation. The independent mode keeps each
+scene's network half-way between the source and the trained weights (WiSE-FT's default share):
+measured, it kept far more of the source score for a little less gain on the target.
 """
 
 from __future__ import annotations
@@ -73,6 +75,12 @@ class AdaptConfig:
         "picked by the scene at inference; adapt = one set that follows training; "
         "frozen = the source statistics throughout",
     )
+    merge: float | None = option(
+        None,
+        "share of the way from a scene's starting weights to its trained ones that the adapted "
+        "network keeps (weight-space ensembling, WiSE-FT; 1 = the trained weights; default: "
+        "the mode's, 0.5 independent as measured, 1 sequential)",
+    )
     labels: LabelSource = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
         None,
@@ -95,6 +103,12 @@ class AdaptConfig:
         if self.replay.mix is not None:
             return self.replay.mix
         return 1.0 if self.mode == "sequential" else 0.0
+
+    def merge_share(self) -> float:
+        """The share of the trained weights kept: the one given, else the mode's default."""
+        if self.merge is not None:
+            return self.merge
+        return 1.0 if self.mode == "sequential" else 0.5
 
 
 @dataclass

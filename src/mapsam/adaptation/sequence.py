@@ -27,6 +27,7 @@ from torch import nn
 
 from mapsam.adaptation.config import AdaptConfig
 from mapsam.adaptation.replay import mixed_plan, replay_pool
+from mapsam.adaptation.weight_merge import merge_state
 from mapsam.config import from_args, to_dict
 from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import label_path
@@ -266,10 +267,19 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
             ]
         ),
     }
+    trained = [s.get("trained") for s in steps]
+    merged = bool(steps) and all(trained)  # then also what the trained weights scored
+    if merged:
+        pairs = zip(trained, steps, strict=True)
+        trained_gains = [t["after"] - s["before"] for t, s in pairs if s["before"] is not None]
+        out["mean_gain_trained"] = _mean(trained_gains)
     base = record["baseline"]["source_val"]
     independent = [s["source_val_after"] for s in steps if s.get("source_val_after") is not None]
     if independent and base is not None:
         out["source_val_change"] = _mean(independent) - base
+        if merged:
+            unmerged = [t["source_val_after"] for t in trained]
+            out["source_val_change_trained"] = _mean(unmerged) - base
         adapted = [s.get("source_val_after_adapted_bn") for s in steps]
         if all(v is not None for v in adapted):
             out["source_val_change_adapted_bn"] = _mean(adapted) - base
@@ -282,6 +292,21 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
         now = final["source_val"]
         out["source_val_change"] = now - base if base is not None and now is not None else None
     return out
+
+
+def trained_end(record: dict[str, Any]) -> dict[str, Any] | None:
+    """A merged run (``--merge`` < 1) as its trained weights scored it, before the merge: the
+    same training kept whole; None when the run kept its trained weights. A sequence has no
+    final scores there (each scene went on from the merged network)."""
+    steps = record["steps"]
+    if not steps or not all(s.get("trained") for s in steps):
+        return None
+    plain = [
+        {**s, **s["trained"], "merge": 1.0, "trained": None, "source_val_after_adapted_bn": None}
+        for s in steps
+    ]
+    out = {k: v for k, v in record.items() if k != "final"} | {"steps": plain}
+    return out | {"summary": summarize(out)}
 
 
 def replay_routing(
@@ -365,6 +390,9 @@ def adapt_sequence(
     domain_bn: dict[str, BNState] = {}
     train_cfg = dataclasses.replace(cfg.train, freeze_bn=cfg.bn == "frozen")
     replay_cfg = dataclasses.replace(cfg.replay, mix=cfg.replay_mix())
+    merge = cfg.merge_share()
+    if not 0 <= merge <= 1:
+        raise InputError(f"--merge {merge:g}: the share of the trained weights must be in [0, 1]")
     own_per_batch = train_cfg.batch_size / (1 + replay_cfg.mix)
     if cfg.bn == "domain" and replay_cfg.mix > 0 and own_per_batch < 2:
         raise InputError(
@@ -440,6 +468,7 @@ def adapt_sequence(
             "init": str(weights.resolve()),
             "replay_frames": len(pool),
         }
+        start_state = {k: v.clone() for k, v in model.state_dict().items()}
         routing = None
         if cfg.bn == "domain" and pool:  # replay frames keep their own domain's statistics
             stored = {SOURCE: source_bn, **domain_bn}
@@ -454,6 +483,13 @@ def adapt_sequence(
             run_config=run_record,
             routing=routing,
         )
+        trained = None
+        if merge < 1:  # score the trained end too, then keep the network part of the way there
+            trained = {"after": score(model, val_sets[scene.name], device)}
+            if cfg.mode == "independent":
+                own = source_bn if cfg.bn == "domain" else None
+                trained["source_val_after"] = score(model, source_val_frames, device, own)
+            model.load_state_dict(merge_state(start_state, model.state_dict(), merge))
         adapted_bn = None
         if cfg.bn == "domain":  # keep the domain's statistics, give the model back the source's
             adapted_bn = domain_bn[domain] = bn_state(model)
@@ -473,6 +509,8 @@ def adapt_sequence(
             "train_seconds": sum(h["train_seconds"] for h in result.history),
             "seconds": time.perf_counter() - start,
             "checkpoint": str(target.relative_to(root)),
+            "merge": merge,
+            "trained": trained,
         }
         if cfg.mode == "independent":  # each scene's model is its own: score and keep it here
             step["source_val_after"] = score(model, source_val_frames, device)

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from mapsam.adaptation.sequence import trained_end
 from mapsam.report.figures import figure_png
 
 SOURCE_VAL = "source val"
@@ -40,13 +41,20 @@ def end_scores(rec: dict[str, Any]) -> dict[str, Any]:
 def adaptation_table(runs: Mapping[str, dict[str, Any]]) -> str:
     """Markdown: per run, mean mIoU of the training labels (and their margin over the model
     before adapting), of the source model / after each scene, final, forgetting,
-    source-validation change and training seconds per scene."""
+    source-validation change and training seconds per scene; a merged run (``--merge``) also
+    as its trained weights scored."""
     columns = [
         "run", "labels (margin)", "source model", "after each scene", "gain", "after sequence",
         "forgetting", "source val (change)", "train s / scene",
     ]  # fmt: skip
     rows = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
+    shown: dict[str, dict[str, Any]] = {}
     for name, rec in runs.items():
+        shown[name] = rec
+        whole = trained_end(rec)
+        if whole is not None:  # a merged run: its trained weights' scores on the next row
+            shown[f"{name}: trained weights, not merged"] = whole
+    for name, rec in shown.items():
         s = rec.get("summary", {})
         steps = rec["steps"]
         secs = np.mean([st["train_seconds"] for st in steps]) if steps else None
