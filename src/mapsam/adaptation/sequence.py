@@ -468,7 +468,9 @@ def adapt_sequence(
             "init": str(weights.resolve()),
             "replay_frames": len(pool),
         }
-        start_state = {k: v.clone() for k, v in model.state_dict().items()}
+        start_state = (  # the weights the scene starts from, kept only when merging
+            {k: v.clone() for k, v in model.state_dict().items()} if merge < 1 else None
+        )
         routing = None
         if cfg.bn == "domain" and pool:  # replay frames keep their own domain's statistics
             stored = {SOURCE: source_bn, **domain_bn}
