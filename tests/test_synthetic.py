@@ -16,7 +16,7 @@ from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.synthetic import DOMAINS, generate_scene, regenerate, write_preview
 from mapsam.data.synthetic.generate import STRUCTURE, build_scene, camera_intrinsics
-from mapsam.data.synthetic.sensor import SensorConfig, depth_sigma
+from mapsam.data.synthetic.sensor import SensorConfig, depth_sigma, exposure_gains
 from mapsam.data.synthetic.style import (
     DomainStyle,
     check_style,
@@ -249,3 +249,18 @@ def test_domain_styles_differ_and_round_trip():
         get_style(bad)
     with pytest.raises(InputError, match="unknown parameter"):
         style_from_dict({"name": "x", "sparkle": 1})
+
+
+def test_exposure_drifts_by_the_same_small_amount_in_short_and_long_scenes():
+    # The drift once was scaled by its spread over the scene's own frames, which is nearly zero
+    # in a short scene: 16-frame scenes came out black or white.
+    cfg = SensorConfig()
+    for frames in (4, 16, 300):
+        logs = np.concatenate(
+            [np.log(exposure_gains(frames, np.random.default_rng(s), cfg, 15.0)) for s in range(60)]
+        )
+        assert np.abs(logs).max() < 5 * cfg.exposure_jitter
+        assert 0.5 * cfg.exposure_jitter < logs.std() < 1.5 * cfg.exposure_jitter
+    gains = exposure_gains(300, np.random.default_rng(0), cfg, 15.0)
+    assert np.abs(np.diff(np.log(gains))).max() < 0.01  # a slow drift, not flicker
+    assert np.all(exposure_gains(5, np.random.default_rng(0), SensorConfig(noise=False), 15.0) == 1)

@@ -41,7 +41,7 @@ from mapsam.errors import InputError
 from mapsam.io import make_dirs, read_json, write_json
 from mapsam.progress import progress
 
-GENERATOR_VERSION = "1.0"
+GENERATOR_VERSION = "1.1"
 """Bumped whenever the same recipe would give different bytes."""
 RECIPE_FILE = "recipe.json"
 GENERATOR = "mapsam.data.synthetic"

@@ -109,14 +109,21 @@ class DepthSensor:
 def exposure_gains(
     n_frames: int, rng: np.random.Generator, cfg: SensorConfig, fps: float
 ) -> np.ndarray:
-    """(n_frames,) relative exposure per frame: slow auto-exposure drift around 1."""
+    """(n_frames,) relative exposure per frame: slow auto-exposure drift around 1, its log a
+    stationary process with standard deviation ``exposure_jitter`` whatever the scene's length.
+
+    The smoothed noise is scaled by the filter's own gain, not by the frames' spread: over a
+    few frames (well under the drift's time scale) that spread is nearly zero, and dividing by
+    it once turned a 16-frame scene's gain into 1e-14 (black) or 1e14 (white)."""
     if not cfg.noise or cfg.exposure_jitter <= 0:
         return np.ones(n_frames)
     sigma = fps * 1.5
-    x = ndimage.gaussian_filter1d(rng.standard_normal(n_frames + int(6 * sigma)), sigma)
-    x = x[int(3 * sigma) : int(3 * sigma) + n_frames]
-    x = x / (x.std() + 1e-9)
-    return np.exp(cfg.exposure_jitter * x)
+    pad = int(3 * sigma)
+    x = ndimage.gaussian_filter1d(rng.standard_normal(n_frames + 2 * pad), sigma)
+    impulse = np.zeros(2 * pad + 1)
+    impulse[pad] = 1.0
+    gain = np.linalg.norm(ndimage.gaussian_filter1d(impulse, sigma))  # std of filtered unit noise
+    return np.exp(cfg.exposure_jitter * x[pad : pad + n_frames] / gain)
 
 
 class ColorEffects:
