@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -480,6 +481,16 @@ def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp
     table = adaptation_table({"half": rec}).splitlines()
     names = [r.split(" | ")[0] for r in table[2:]]
     assert names == ["| half", "| half: trained weights, not merged"]
+    # Another share on a copy of the run reuses its training: the same trained checkpoint.
+    shutil.copytree(tmp_path / "half", tmp_path / "quarter")
+    trained_bytes = (tmp_path / "half" / step["checkpoint"]).read_bytes()
+    cfg.merge = 0.25
+    quarter = adapt_sequence(scenes[:1], ckpt, tmp_path / "quarter", cfg, [source], [source])
+    assert (tmp_path / "quarter" / step["checkpoint"]).read_bytes() == trained_bytes
+    assert quarter["steps"][0]["trained"] == step["trained"]
+    kept = load_checkpoint(tmp_path / "quarter" / MODELS_DIR / "target_0.pt").model.state_dict()
+    k = "classifier.4.weight"
+    assert torch.allclose(kept[k], 0.75 * start[k] + 0.25 * trained[k], atol=1e-6)
     cfg.merge = 1.5
     with pytest.raises(InputError, match="must be in"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "bad", cfg, [source], [source])

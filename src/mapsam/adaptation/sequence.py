@@ -459,8 +459,10 @@ def adapt_sequence(
         plan = mixed_plan(len(current), len(pool), replay_cfg.mix, train_cfg.seed, order_seed)
         before = score(model, val_sets[scene.name], device)
         target = checkpoint_path(root, k, scene.name)
+        # Merging comes after training, so the share is not part of what trains: a run at
+        # another --merge reuses these checkpoints (copy the run folder) and only scores.
         run_record = {
-            "adapt": to_dict(cfg),
+            "adapt": {k: v for k, v in to_dict(cfg).items() if k != "merge"},
             "position": k,
             "scene": str(scene.root.resolve()),
             "scene_id": scene_id(scene),
@@ -522,7 +524,8 @@ def adapt_sequence(
                 )
             step["model"] = str(
                 save_model(root / MODELS_DIR / f"{scene.name}.pt", model, ckpt.backbone,
-                           run_record, {domain: adapted_bn} if adapted_bn else {}).relative_to(root)
+                           {**run_record, "merge": merge},
+                           {domain: adapted_bn} if adapted_bn else {}).relative_to(root)
             )  # fmt: skip
         record["steps"].append(step)
         record["summary"] = summarize(record)
