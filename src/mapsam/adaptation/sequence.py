@@ -462,7 +462,7 @@ def adapt_sequence(
         # Merging comes after training, so the share is not part of what trains: a run at
         # another --merge reuses these checkpoints (copy the run folder) and only scores.
         run_record = {
-            "adapt": {k: v for k, v in to_dict(cfg).items() if k != "merge"},
+            "adapt": {name: v for name, v in to_dict(cfg).items() if name != "merge"},
             "position": k,
             "scene": str(scene.root.resolve()),
             "scene_id": scene_id(scene),
