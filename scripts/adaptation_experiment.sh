@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # The adaptation experiment of docs/adaptation.md: 6 synthetic target scenes (target-A, B, C,
 # twice each), FRAMES frames each, labelled once by the source model through the pipeline (every
-# EVERY-th frame rendered and refined: >= 150 training frames per scene with the defaults), then
-# adapted in the runs below. Every run scores the unadapted model too ("no adaptation").
+# EVERY-th frame rendered and refined: 150 labelled frames per scene with the defaults, 120 of
+# them before the validation part), then adapted in the runs below. Every run scores the
+# unadapted model too ("no adaptation").
 #   independent (the thesis code's protocol: each scene from the source model, no replay; the
 #     network kept half-way between the source and the trained weights, --merge 0.5, and the
 #     trained weights scored beside it): refined labels with batch norm per domain (and, from
 #     the same training, adapted in one set) or frozen; pseudo-labels; refined with source
-#     frames replayed 1:1 (--mix 1)
+#     frames replayed 1:1 (--mix 1, from a pool of a quarter of the source training frames)
 #   sequential (scene after scene with replay of earlier scenes and 10% of the source set):
 #     refined labels with batch norm per domain or adapted in one set; pseudo-labels
 # RUNS="name ..." runs only those (see ALL below); the report takes every finished run.
@@ -43,7 +44,7 @@ run() {  # NAME FLAGS...
 ALL=(
     "independent_refined|--mode independent --labels refined --bn domain|independent, refined, BN per domain, merged 0.5"
     "independent_pseudo|--mode independent --labels pseudo --bn domain|independent, pseudo, BN per domain, merged 0.5"
-    "independent_refined_source_replay|--mode independent --labels refined --bn domain --mix 1|independent + source replay 1:1, refined, BN per domain, merged 0.5"
+    "independent_refined_source_replay|--mode independent --labels refined --bn domain --mix 1 --source-fraction 0.25|independent + source replay 1:1 (a quarter of the source frames), refined, BN per domain, merged 0.5"
     "sequential_refined|--mode sequential --labels refined --bn domain|sequential + replay, refined, BN per domain"
     "independent_refined_bn_frozen|--mode independent --labels refined --bn frozen|independent, refined, BN frozen, merged 0.5"
     "sequential_refined_bn_adapt|--mode sequential --labels refined --bn adapt|sequential + replay, refined, BN adapted"

@@ -236,6 +236,14 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     )
     table = (tmp_path / "rep" / "adaptation.md").read_text()
     assert "| a |" in table and "| b |" in table
+    other = tmp_path / "other_val"  # the same run as if scored on other source rooms
+    other.mkdir()
+    (other / METRICS_FILE).write_text(json.dumps({**record, "source_val": ["/elsewhere/room"]}))
+    report = ["adapt-report", str(tmp_path / "run"), str(other), "--out", str(tmp_path / "r2")]
+    assert main(report) == 2
+    err = capsys.readouterr().err
+    assert "share no 'no adaptation'" in err and "other_val: " in err and "/elsewhere/room" in err
+    assert not (tmp_path / "r2").exists(), "nothing written for runs that do not compare"
 
 
 @pytest.mark.slow

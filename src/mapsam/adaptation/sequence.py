@@ -249,6 +249,11 @@ def recorded_scenes(given: Sequence[str | Path] | None, record: dict, key: str) 
     return found
 
 
+def was_merged(steps: Sequence[dict[str, Any]]) -> bool:
+    """Whether every step kept a merged network and scored its trained weights beside it."""
+    return bool(steps) and all(s.get("trained") for s in steps)
+
+
 def summarize(record: dict[str, Any]) -> dict[str, Any]:
     """Mean before/after gain per scene, forgetting of earlier scenes, drop on source val."""
     steps = record["steps"]
@@ -268,7 +273,7 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
         ),
     }
     trained = [s.get("trained") for s in steps]
-    merged = bool(steps) and all(trained)  # then also what the trained weights scored
+    merged = was_merged(steps)  # then also what the trained weights scored
     if merged:
         pairs = zip(trained, steps, strict=True)
         trained_gains = [t["after"] - s["before"] for t, s in pairs if s["before"] is not None]
@@ -299,7 +304,7 @@ def trained_end(record: dict[str, Any]) -> dict[str, Any] | None:
     same training kept whole; None when the run kept its trained weights. A sequence has no
     final scores there (each scene went on from the merged network)."""
     steps = record["steps"]
-    if not steps or not all(s.get("trained") for s in steps):
+    if not was_merged(steps):
         return None
     plain = [
         {**s, **s["trained"], "merge": 1.0, "trained": None, "source_val_after_adapted_bn": None}

@@ -1,7 +1,8 @@
 """``mapsam adapt-report RUN... --out DIR``: compare adaptation runs in one table and figure.
 
 Each run is a ``mapsam adapt`` folder; the unadapted source model (from the first run's record)
-appears as "no adaptation". Writes DIR/adaptation.md and DIR/adaptation.png.
+appears as "no adaptation", so the runs must share the scenes, the source checkpoint and the
+source-validation scenes. Writes DIR/adaptation.md and DIR/adaptation.png.
 """
 
 from __future__ import annotations
@@ -37,6 +38,20 @@ def run(args: argparse.Namespace) -> int:
     scenes = {tuple(rec["scenes"]) for rec in runs.values()}
     if len(scenes) > 1:
         raise InputError("the runs adapted on different scene sequences; compare like with like")
+    # "no adaptation" is the first run's source model on its source-validation set: every run's
+    # gains and source change must be against the same one.
+    references = {n: (rec["checkpoint"], rec["source_val"]) for n, rec in runs.items()}
+    if len({repr(ref) for ref in references.values()}) > 1:
+        listed = "; ".join(
+            f"{n}: {ckpt}, source val {val[0] if val else 'none'}"
+            + (f" (+{len(val) - 1} more)" if len(val) > 1 else "")
+            for n, (ckpt, val) in references.items()
+        )
+        raise InputError(
+            "the runs start from different source checkpoints or score different source "
+            f"validation scenes, so they share no 'no adaptation' ({listed}); compare like "
+            "with like"
+        )
     out = Path(args.out)
     table = adaptation_table(runs)
     write_bytes(out / "adaptation.png", adaptation_figure(runs))
