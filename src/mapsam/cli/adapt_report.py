@@ -40,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("the runs adapted on different scene sequences; compare like with like")
     # "no adaptation" is the first run's source model on its source-validation set: every run's
     # gains and source change must be against the same one.
-    references = {n: (rec["checkpoint"], rec["source_val"]) for n, rec in runs.items()}
-    if len({repr(ref) for ref in references.values()}) > 1:
+    references = {n: (rec["checkpoint"], tuple(rec["source_val"])) for n, rec in runs.items()}
+    if len(set(references.values())) > 1:
         listed = "; ".join(
             f"{n}: {ckpt}, source val {val[0] if val else 'none'}"
             + (f" (+{len(val) - 1} more)" if len(val) > 1 else "")
