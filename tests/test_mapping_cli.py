@@ -104,12 +104,13 @@ def test_bench_reports_rates_and_accuracy():
     bench.add_arguments(parser)
     args = parser.parse_args(
         ["--voxels", "0.1", "--sizes", "64x48", "--frames", "6", "--renders", "3", "--repeats",
-         "1", "--no-open3d", "--room-voxel", "0.2"]
+         "1", "--no-open3d", "--room-voxel", "0.2", "--torch-ops"]
     )  # fmt: skip
     result = bench.run(args)
     run = result["runs"][0]
     for key in ("geometry_integrate_fps", "semantic_integrate_fps", "render_fps"):
-        assert run[key] > 0
+        assert run[key] > 0 and run[f"torch_ops_{key}"] > 0
+        assert run[f"compiled_vs_torch_ops_{key[:-4]}"] > 0
     assert run["depth_median_error_voxels"] < 0.25
     room = result["memory_10x10x3_room"]
     assert 0 < room["used_gib"] <= room["dense_gib"]

@@ -4,9 +4,10 @@ Frames come from the analytic furnished room (exact depth and labels; ``--scene`
 ScanNet-layout folder instead, e.g. one written by ``mapsam.data.synthetic``). For each voxel
 size and image size the same frames are integrated by mapsam (geometry only, then with GT
 labels) and by Open3D's ``VoxelBlockGrid`` (same truncation, block resolution and depth
-range), then ray cast at the same poses. Everything runs in one process one after the other,
-and each rate is the best of a few alternating rounds, so the ratios hold on a shared machine;
-absolute rates on a busy machine are lower bounds.
+range), then ray cast at the same poses; on the CPU mapsam runs its compiled loops, and
+``--torch-ops`` times the torch operations (the path CUDA runs) beside them. Everything runs
+in one process one after the other, and each rate is the best of a few alternating rounds, so
+the ratios hold on a shared machine; absolute rates on a busy machine are lower bounds.
 """
 
 from __future__ import annotations
@@ -47,6 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, cuda, auto")
     parser.add_argument("--no-open3d", action="store_true", help="skip the Open3D comparison")
     parser.add_argument(
+        "--torch-ops",
+        action="store_true",
+        help="on the CPU, also time the torch operations (CUDA's path) in the same rounds",
+    )
+    parser.add_argument(
         "--room-voxel",
         type=float,
         default=0.03,
@@ -79,8 +85,10 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _time_integrate(cfg: MapConfig, frames: list[Frame], device, labels: bool) -> tuple:
-    m = SemanticMap(cfg, device)
+def _time_integrate(
+    cfg: MapConfig, frames: list[Frame], device, labels: bool, compiled: bool | None = None
+) -> tuple:
+    m = SemanticMap(cfg, device, compiled)
     _sync(device)
     start = time.perf_counter()
     for f in frames:
@@ -213,6 +221,7 @@ def _bench_one(
     """One voxel size and image size; every rate is the best of ``--repeats`` rounds that
     alternate mapsam and Open3D, so that a busy moment of a shared machine hits both alike."""
     cfg = MapConfig(voxel_size=voxel)
+    torch_ops = args.torch_ops and device.type == "cpu"
     best: dict[str, float] = {}
     o3: dict[str, Any] = {}
     run_: dict[str, Any] = {"voxel_m": voxel, "size": format_size(size)}
@@ -231,6 +240,12 @@ def _bench_one(
             o3 = _open3d(cfg, frames, renders, size)
             rates["open3d_integrate_fps"] = o3.pop("integrate_fps")
             rates["open3d_render_fps"] = o3.pop("render_fps")
+        if torch_ops:
+            _, geo_s = _time_integrate(geo_cfg, frames, device, False, compiled=False)
+            m_ops, sem_s = _time_integrate(cfg, frames, device, True, compiled=False)
+            rates["torch_ops_geometry_integrate_fps"] = len(frames) / geo_s
+            rates["torch_ops_semantic_integrate_fps"] = len(frames) / sem_s
+            rates["torch_ops_render_fps"] = _render_quality(m_ops, renders, size)["render_fps"]
         best = {k: max(v, best.get(k, 0.0)) for k, v in rates.items()}
     run_.update(best)
     stats = m.memory_stats()
@@ -243,6 +258,9 @@ def _bench_one(
             best["geometry_integrate_fps"] / best["open3d_integrate_fps"]
         )
         run_["render_vs_open3d_depth_only"] = best["render_fps"] / best["open3d_render_fps"]
+    if torch_ops:
+        for key in ("geometry_integrate_fps", "semantic_integrate_fps", "render_fps"):
+            run_[f"compiled_vs_torch_ops_{key[:-4]}"] = best[key] / best[f"torch_ops_{key}"]
     return run_
 
 
@@ -263,7 +281,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         frames, source = _frames(args, size)
         results["scene"] = source
         renders = frames[:: max(1, len(frames) // args.renders)][: args.renders]
-        _time_integrate(MapConfig(voxel_size=0.1), frames[:3], device, True)  # warm-up
+        # warm-up, which also compiles the CPU loops (or loads them from numba's cache)
+        warm, _ = _time_integrate(MapConfig(voxel_size=0.1), frames[:3], device, True)
+        warm.render(renders[0].K_color, renders[0].pose, size)
         for voxel in args.voxels:
             results["runs"].append(
                 _bench_one(args, voxel, size, frames, renders, device, have_open3d)

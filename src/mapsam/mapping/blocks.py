@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from mapsam.errors import InputError
@@ -34,6 +35,15 @@ def _grown(tensor: torch.Tensor, capacity: int, used: int) -> torch.Tensor:
     out[:used].copy_(tensor[:used])
     out[used:].zero_()
     return out
+
+
+def distinct(values: torch.Tensor, stamp: torch.Tensor) -> torch.Tensor:
+    """Distinct entries of ``values`` (indices into ``stamp``, an int32 scratch tensor) in
+    O(N), without sorting: each entry remembers the last position that wrote it, and only that
+    position survives."""
+    order = torch.arange(values.numel(), dtype=torch.int32, device=values.device)
+    stamp.index_put_((values,), order)
+    return values[stamp.index_select(0, values) == order]
 
 
 @dataclass(frozen=True)
@@ -77,6 +87,8 @@ class BlockGrid:
         self._dims_list = [0, 0, 0]
         self._stamp = torch.zeros(0, dtype=torch.int32, device=device)
         self._fine_stamp = torch.zeros(0, dtype=torch.int32, device=device)
+        self._mark = 0
+        """The last mark the compiled loops wrote into the stamps (negative; see below)."""
         r = torch.arange(resolution, device=device)
         x, y, z = torch.meshgrid(r, r, r, indexing="ij")
         self.local = torch.stack([x, y, z], -1).reshape(-1, 3)
@@ -144,12 +156,19 @@ class BlockGrid:
 
     def unique_cells(self, cells: torch.Tensor, half_blocks: bool = False) -> torch.Tensor:
         """Distinct values of ``cells`` (index cells, or with ``half_blocks`` the numbers
-        ``cell * 8 + octant`` of half-block cells) in O(N), without sorting: each entry
-        remembers the last position that wrote it, and only that position survives."""
-        stamp = self._fine_stamp if half_blocks else self._stamp
-        order = torch.arange(cells.numel(), dtype=torch.int32, device=cells.device)
-        stamp.index_put_((cells,), order)
-        return cells[stamp.index_select(0, cells) == order]
+        ``cell * 8 + octant`` of half-block cells), by :func:`distinct`."""
+        return distinct(cells, self._fine_stamp if half_blocks else self._stamp)
+
+    def stamps_for_kernels(self) -> tuple[np.ndarray, np.ndarray, np.int32]:
+        """The half-block and block stamps (CPU) and a mark not yet in them, for compiled
+        loops that deduplicate cells by stamping: marks count down from -1, below the
+        positions (>= 0) that :meth:`unique_cells` writes, so neither mistakes the other's."""
+        if self._mark <= np.iinfo(np.int32).min:
+            self._stamp.zero_()
+            self._fine_stamp.zero_()
+            self._mark = 0
+        self._mark -= 1
+        return self._fine_stamp.numpy(), self._stamp.numpy(), np.int32(self._mark)
 
     def slots_of_cells(self, cells: torch.Tensor, allocate: bool) -> torch.Tensor:
         """Slots of distinct index cells; unallocated ones get new slots when ``allocate``."""

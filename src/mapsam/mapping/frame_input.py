@@ -15,6 +15,8 @@ import torch
 from mapsam import labels as nyu40
 from mapsam.camera import Size
 from mapsam.errors import InputError
+from mapsam.mapping import integrate_kernels as kernels
+from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.config import MapConfig
 from mapsam.mapping.semantics import MeasurementModel
 
@@ -54,10 +56,12 @@ def prepare_frame(
     probs: ArrayLike | None,
     confidence: ArrayLike | None,
     device: torch.device,
+    compiled: bool | None = None,
 ) -> FrameTensors | None:
     """The frame's tensors, or None when no pixel has usable depth.
 
-    ``touch_rays`` (3, N) are the camera rays (z = 1) of every ``stride``-th pixel.
+    ``touch_rays`` (3, N) are the camera rays (z = 1) of every ``stride``-th pixel;
+    ``compiled``: see :func:`~mapsam.mapping.compiled.use_compiled`.
     """
     d = _as_image(depth, "depth", device)
     if not d.is_floating_point():
@@ -67,28 +71,25 @@ def prepare_frame(
     planes = torch.empty((3 if hard else 2, h + 2, w + 2), device=device)
     for border in (planes[:, 0], planes[:, -1], planes[:, :, 0], planes[:, :, -1]):
         border.zero_()
-    depth_p, weight_p = planes[0, 1:-1, 1:-1], planes[1, 1:-1, 1:-1]
-    # usable depth: min_depth < d < max_depth, NaN not; in float arithmetic (sign of a product
-    # that is positive inside the range), as torch's comparisons into bool tensors are slow
-    d = d.float().nan_to_num(0.0, 0.0, 0.0)
-    inside = (d - cfg.min_depth).mul_(cfg.max_depth - d).clamp_(min=0).sign_()
-    torch.mul(d, inside, out=depth_p)
-    strided = depth_p[::stride, ::stride].reshape(-1)
-    sub = strided.nonzero().squeeze(1)
-    if sub.numel() == 0:
-        return None
-    if cfg.weighting == "inverse_square":  # 1 / 0 = inf marks no depth: weight 0
-        torch.mul(depth_p, depth_p, out=weight_p).reciprocal_().nan_to_num_(posinf=0.0)
-    else:
-        weight_p.copy_(depth_p > 0)
-    cam = touch_rays.index_select(1, sub) * strided.index_select(0, sub)
     rot = torch.from_numpy(pose[:3, :3]).float().to(device)
     centre = torch.from_numpy(pose[:3, 3]).float().to(device)
+    if use_compiled(compiled, device):
+        depth_range = np.array([cfg.min_depth, cfg.max_depth], dtype=np.float32)
+        inverse_square = cfg.weighting == "inverse_square"
+        found = kernels.usable_depth(
+            d.float().numpy(), depth_range, inverse_square, planes.numpy(), stride,
+            touch_rays.numpy(), rot.numpy(), centre.numpy(),
+        )  # fmt: skip
+        points = torch.from_numpy(found)
+    else:
+        points = _usable_depth(cfg, d, planes, stride, touch_rays, rot, centre)
+    if points.shape[1] == 0:
+        return None
     frame = FrameTensors(
         depth=planes[0].view(-1),
         weight=planes[1].view(-1),
         size=(w, h),
-        points=torch.addmm(centre[:, None], rot, cam),
+        points=points,
     )
     if labels is not None and probs is not None:
         raise InputError("give labels or probs, not both")
@@ -108,6 +109,34 @@ def prepare_frame(
         label_p.masked_fill_(conf < threshold, 0)
     frame.labels = planes[2].view(-1)
     return frame
+
+
+def _usable_depth(
+    cfg: MapConfig,
+    d: torch.Tensor,
+    planes: torch.Tensor,
+    stride: int,
+    touch_rays: torch.Tensor,
+    rot: torch.Tensor,
+    centre: torch.Tensor,
+) -> torch.Tensor:
+    """Fill the depth and weight planes; the world points (3, M) of the usable samples of
+    ``depth[::stride, ::stride]`` (torch operations; the CPU runs the compiled loop)."""
+    depth_p, weight_p = planes[0, 1:-1, 1:-1], planes[1, 1:-1, 1:-1]
+    # usable depth: min_depth < d < max_depth, NaN not; in float arithmetic (sign of a product
+    # that is positive inside the range), as torch's comparisons into bool tensors are slow
+    d = d.float().nan_to_num(0.0, 0.0, 0.0)
+    inside = (d - cfg.min_depth).mul_(cfg.max_depth - d).clamp_(min=0).sign_()
+    torch.mul(d, inside, out=depth_p)
+    if cfg.weighting == "inverse_square":  # 1 / 0 = inf marks no depth: weight 0
+        torch.mul(depth_p, depth_p, out=weight_p).reciprocal_().nan_to_num_(posinf=0.0)
+    else:
+        weight_p.copy_(depth_p > 0)
+    strided = depth_p[::stride, ::stride].reshape(-1)
+    sub = strided.nonzero().squeeze(1)
+    x, y, z = touch_rays.index_select(1, sub) * strided.index_select(0, sub)
+    # term by term, as the compiled loop sums (a matmul's order would differ in rounding)
+    return rot[:, :1] * x + rot[:, 1:2] * y + rot[:, 2:] * z + centre[:, None]
 
 
 def _as_image(image: ArrayLike, what: str, device: torch.device) -> torch.Tensor:

@@ -1,6 +1,7 @@
 """Projective TSDF integration of one depth frame, with Kimera's label fusion in the band.
 
-Work per frame is vectorised over blocks, never over voxels or pixels in Python:
+Work per frame is vectorised over blocks, never over voxels or pixels in Python (on the CPU
+the same steps run as compiled loops, integrate_kernels.py):
 1. the blocks a frame touches: a point's box of +-truncation per axis (truncation <= half a
    block) covers exactly 2 blocks per axis, the same 2 for every point in one half-block
    cell; so points are first deduplicated by half-block cell, then each distinct cell adds
@@ -19,8 +20,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from mapsam.mapping import integrate_kernels as kernels
 from mapsam.mapping.blocks import BlockGrid
 from mapsam.mapping.chunks import chunk_length, chunks
+from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.config import MapConfig
 from mapsam.mapping.frame_input import FrameTensors
 from mapsam.mapping.semantics import RENORM_AT, RENORM_SHIFT, SCORE_FLOOR, MeasurementModel
@@ -28,10 +31,21 @@ from mapsam.mapping.semantics import RENORM_AT, RENORM_SHIFT, SCORE_FLOOR, Measu
 _CORNERS = torch.tensor([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
 
-def touched_slots(grid: BlockGrid, cfg: MapConfig, points: torch.Tensor) -> torch.Tensor:
+def touched_slots(
+    grid: BlockGrid, cfg: MapConfig, points: torch.Tensor, compiled: bool | None = None
+) -> torch.Tensor:
     """Slots of every block within the truncation distance (per axis) of a point (3, N),
-    allocating the missing ones. Arithmetic in float32 is exact here (< 2^24 index cells)."""
+    allocating the missing ones. Arithmetic in float32 is exact here (< 2^24 index cells).
+    ``compiled``: see :func:`~mapsam.mapping.compiled.use_compiled`."""
     device = points.device
+    if use_compiled(compiled, device):
+        scale = np.float32(2.0 / cfg.block_size)
+        half = kernels.half_block_cells(points.contiguous().numpy(), scale)
+        grid.ensure_box(((half.min(1) >> 1) - 1).tolist(), ((half.max(1) >> 1) + 1).tolist())
+        cells = kernels.touched_cells(
+            half, grid.origin.numpy(), grid.strides.numpy(), *grid.stamps_for_kernels()
+        )
+        return grid.slots_of_cells(torch.from_numpy(cells), allocate=True)
     half = (points * (2.0 / cfg.block_size)).floor_()  # half-block cells
     blocks = (half * 0.5).floor_()
     octant = half.sub_(blocks * 2)  # 0 / 1 per axis: lower / upper half of the block
@@ -54,9 +68,12 @@ def integrate_frame(
     frame: FrameTensors,
     K: np.ndarray,
     pose: np.ndarray,
+    compiled: bool | None = None,
 ) -> int:
-    """Fuse one prepared frame into ``grid``; returns the number of blocks it touched."""
-    slots = touched_slots(grid, cfg, frame.points)
+    """Fuse one prepared frame into ``grid``; returns the number of blocks it touched.
+    ``compiled``: see :func:`~mapsam.mapping.compiled.use_compiled`."""
+    compiled = use_compiled(compiled, grid.device)
+    slots = touched_slots(grid, cfg, frame.points, compiled)
     if slots.numel() == 0:
         return 0
     grid.version += 1
@@ -67,6 +84,11 @@ def integrate_frame(
     block_cam = ((origins - torch.from_numpy(pose[:3, 3]).to(device)) @ rot).float().T
     local_cam = (((grid.local.to(torch.float64) + 0.5) * cfg.voxel_size) @ rot).float().T
     semantic = model is not None and (frame.labels is not None or frame.scores is not None)
+    if compiled:
+        found = _integrate_compiled(grid, cfg, semantic, frame, K, block_cam, local_cam, slots)
+        if semantic:
+            _fuse_labels(grid, model, frame, *found)
+        return int(slots.numel())
     per_chunk = max(1, chunk_length(device) // grid.voxels_per_block)
     measured = []
     for part in chunks(slots.numel(), per_chunk):
@@ -138,6 +160,41 @@ def _integrate_blocks(
     positions = (slots * nv)[:, None] + torch.arange(nv, device=device)
     voxel = positions.view(-1).index_select(0, inside)
     return voxel, value
+
+
+def _integrate_compiled(
+    grid: BlockGrid,
+    cfg: MapConfig,
+    semantic: bool,
+    frame: FrameTensors,
+    K: np.ndarray,
+    block_cam: torch.Tensor,
+    local_cam: torch.Tensor,
+    slots: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_integrate_blocks` of all blocks in one compiled loop (CPU tensors)."""
+    w, h = frame.size
+    trunc = cfg.truncation
+    camera = np.array([K[0, 0], K[1, 1], K[0, 2] + 1.5, K[1, 2] + 1.5, w + 1.5, h + 1.5])
+    limits = np.array([trunc, 1 / trunc, 1 / (trunc - cfg.voxel_size), cfg.max_weight, 1e-6, 1e-20])
+    hard = frame.labels is not None
+    voxel, pix = kernels.update_voxels(
+        block_cam.contiguous().numpy(),
+        local_cam.contiguous().numpy(),
+        slots.numpy(),
+        frame.depth.numpy(),
+        frame.weight.numpy(),
+        frame.labels.numpy() if hard else frame.depth.numpy()[:0],
+        (1 if hard else 2) if semantic else 0,
+        camera.astype(np.float32),
+        w + 2,
+        limits.astype(np.float32),
+        cfg.weight_dropoff,
+        grid.data["tsdf"].numpy(),
+        grid.data["weight"].numpy(),
+    )
+    voxel, pix = torch.from_numpy(voxel), torch.from_numpy(pix)
+    return voxel, (frame.labels.index_select(0, pix) if hard else pix)
 
 
 def _scalar(value: float, device: torch.device) -> torch.Tensor:

@@ -15,11 +15,13 @@ Newton step on the trilinear TSDF (exact for a plane); the label is read from th
 holding the surface point.
 
 Everything runs on (3, N) rows (vectorised, unlike (N, 3) columns) in cache-sized chunks of
-rays (see chunks.py).
+rays (see chunks.py); on the CPU the march and its refinement run instead as one compiled loop
+per ray, with the same steps (raycast_kernels.py).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,9 +29,11 @@ import torch
 import torch.nn.functional as F
 
 from mapsam.camera import pixel_rays
-from mapsam.mapping.blocks import BlockGrid
+from mapsam.mapping.blocks import BlockGrid, distinct
 from mapsam.mapping.chunks import chunk_length, chunks
+from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.config import MapConfig
+from mapsam.mapping.raycast_kernels import march_rays
 from mapsam.mapping.semantics import MeasurementModel
 
 MAX_SKIP = 16
@@ -134,6 +138,8 @@ class RenderCache:
         self.labels = torch.full((nv + n * nv,), NO_LABEL, dtype=torch.uint8, device=device)
         self.labels[:nv] = 0
         self.confidence = torch.zeros(nv + n * nv, device=device)
+        self._stamp = torch.zeros(nv + n * nv, dtype=torch.int32, device=device)
+        """Scratch for finding the distinct voxels of a frame's rays (see blocks.distinct)."""
 
     def voxels_and_blocks(self, points: torch.Tensor) -> torch.Tensor:
         """(6, N): voxel coordinates of points (3, N) over their block coordinates."""
@@ -180,11 +186,12 @@ class RenderCache:
         self, grid: BlockGrid, model: MeasurementModel, pos: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 label and confidence of voxels at flat positions, computed once per voxel and
-        map version (a static map renders many frames that share voxels)."""
+        map version (a static map renders many frames that share voxels, and neighbouring rays
+        of one frame share voxels too)."""
         label = self.labels.index_select(0, pos)
         todo = (label == NO_LABEL).nonzero().squeeze(1)
         if todo.numel():
-            where = pos.index_select(0, todo).long()
+            where = distinct(pos.index_select(0, todo).long(), self._stamp)
             scores = grid.flat("scores").index_select(0, where - self.voxels_per_block)
             new_label, new_conf = model.label_and_confidence(scores)
             self.labels[where] = new_label.to(torch.uint8)
@@ -204,8 +211,10 @@ def raycast(
     rays_cam: torch.Tensor,
     with_probs: bool = False,
     max_depth: float | None = None,
+    compiled: bool | None = None,
 ) -> RenderResult:
-    """Render depth, labels and confidence of the map seen from ``pose`` (camera-to-world)."""
+    """Render depth, labels and confidence of the map seen from ``pose`` (camera-to-world);
+    ``compiled``: see :func:`~mapsam.mapping.compiled.use_compiled`."""
     w, h = size
     n = w * h
     device = grid.device
@@ -220,18 +229,14 @@ def raycast(
         lo, hi = range_map(cache, cfg, K, rays, size)
         t_start = torch.maximum(rays.t_start, lo)
         t_end = torch.minimum(rays.t_end, hi)
-        rid, t_prev, t_hit, f_prev, f_hit = _march_all(cfg, cache, rays, t_start, t_end)
-
-        def finish(part: slice) -> None:
-            ids = rid[part]
-            dirs = rays.dirs.index_select(1, ids)
-            depth, points = _refine(
-                cache, rays.origin, dirs, t_prev[part], t_hit[part], f_prev[part], f_hit[part]
-            )
+        if use_compiled(compiled, device):
+            hits = [_march_compiled(grid, cfg, cache, rays, t_start, t_end)]
+        else:
+            hits = _march_torch(cfg, cache, rays, t_start, t_end)
+        for ids, depth, pos in hits:
             depth_out[ids] = depth
             if model is None:
-                return
-            pos = cache.positions(points)
+                continue
             label, conf = cache.label_and_confidence(grid, model, pos)
             label_out[ids] = label
             conf_out[ids] = conf
@@ -240,15 +245,63 @@ def raycast(
                 scores = grid.flat("scores").index_select(0, where)
                 measured = (label > 0)[:, None]
                 probs_out[ids] = torch.where(measured, model.posterior(scores), 0)
-
-        for part in chunks(rid.numel(), chunk_length(device)):
-            finish(part)
     return RenderResult(
         depth=depth_out.view(h, w).cpu().numpy(),
         label=label_out.view(h, w).cpu().numpy(),
         confidence=conf_out.view(h, w).cpu().numpy(),
         probs=None if probs_out is None else probs_out.view(h, w, -1).cpu().numpy(),
     )
+
+
+Hits = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+"""Rays that met the surface: their ids, depths and the flat positions of the voxels hit."""
+
+
+def _march_torch(
+    cfg: MapConfig, cache: RenderCache, rays: _Rays, t_start: torch.Tensor, t_end: torch.Tensor
+) -> Iterator[Hits]:
+    """The surfaces the rays meet, by vectorised torch operations, in chunks of rays."""
+    rid, t_prev, t_hit, f_prev, f_hit = _march_all(cfg, cache, rays, t_start, t_end)
+    for part in chunks(rid.numel(), chunk_length(rays.origin.device)):
+        ids = rid[part]
+        dirs = rays.dirs.index_select(1, ids)
+        depth, points = _refine(
+            cache, rays.origin, dirs, t_prev[part], t_hit[part], f_prev[part], f_hit[part]
+        )
+        yield ids, depth, cache.positions(points)
+
+
+def _march_compiled(
+    grid: BlockGrid,
+    cfg: MapConfig,
+    cache: RenderCache,
+    rays: _Rays,
+    t_start: torch.Tensor,
+    t_end: torch.Tensor,
+) -> Hits:
+    """The surfaces the rays meet, by the compiled loop (CPU): the same steps as the torch
+    march and refinement."""
+    layout = np.array([grid.shift, int(cache.strides[0]), int(cache.strides[1])], np.int64)
+    constants = np.array([cfg.truncation_voxels, UNSEEN_STEP, 1e-3, 1e-6], np.float32)
+    depth, pos, ids = march_rays(
+        rays.origin[:, 0].numpy(),
+        rays.dirs.numpy(),
+        t_start.numpy(),
+        t_end.numpy(),
+        cache.skip.numpy(),
+        cache.index.numpy(),
+        cache.tsdf.numpy(),
+        layout,
+        constants,
+        _max_steps(cfg, rays),
+    )
+    ids = torch.from_numpy(ids)
+    return ids, torch.from_numpy(depth)[ids], torch.from_numpy(pos)[ids]
+
+
+def _max_steps(cfg: MapConfig, rays: _Rays) -> int:
+    """A bound on a ray's steps (4 per voxel of its length): a guard against endless loops."""
+    return int(4 * float(rays.t_end.max()) / cfg.voxel_size) + 16
 
 
 class _Rays:
@@ -420,7 +473,7 @@ def _march_all(
     ids = (t_start < t_end).nonzero().squeeze(1)
     found: list[tuple[torch.Tensor, ...]] = []
     length = chunk_length(device)
-    max_steps = int(4 * float(rays.t_end.max()) / cfg.voxel_size) + 16
+    max_steps = _max_steps(cfg, rays)
 
     def head(part: slice) -> _Marching | None:
         k = ids[part]
@@ -437,7 +490,7 @@ def _march_all(
         )
         t = t_start.index_select(0, k)
         state = _Marching(static, t, t.clone(), torch.full_like(t, float("nan")))
-        return _march(cfg, cache, rays.origin, state, HEAD_STEPS, found)
+        return _march(cfg, cache, rays.origin, state, HEAD_STEPS, found, fresh=True)
 
     rest = [r for r in map(head, chunks(ids.numel(), length)) if r is not None]
     if rest:
@@ -445,7 +498,7 @@ def _march_all(
         tails = [merged.select(torch.arange(p.start, p.stop, device=device))
                  for p in chunks(merged.t.numel(), length)]  # fmt: skip
         for state in tails:
-            _march(cfg, cache, rays.origin, state, max_steps, found)
+            _march(cfg, cache, rays.origin, state, max_steps, found, fresh=False)
     if not found:
         empty = torch.zeros(0, device=device)
         return empty.long(), empty, empty, empty, empty
@@ -459,14 +512,14 @@ def _march(
     state: _Marching,
     steps: int,
     found: list[tuple[torch.Tensor, ...]],
+    fresh: bool,
 ) -> _Marching | None:
     """Advance rays up to ``steps`` times, appending crossings to ``found``; returns the rays
-    still live (or None)."""
+    still live (or None). ``fresh`` rays have no sample yet, so their first cannot hit."""
     res = cache.resolution
     nv = cache.voxels_per_block
     trunc = cfg.truncation_voxels
     live = torch.ones_like(state.t, dtype=torch.bool)
-    fresh = bool(torch.isnan(state.f_prev[:1]).all())  # first sample of new rays: no hits
     for step_number in range(steps):
         static, t, f_prev = state.static, state.t, state.f_prev
         dirs, inv_dirs, sign = static[0:3], static[3:6], static[6:9]

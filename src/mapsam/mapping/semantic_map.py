@@ -14,6 +14,7 @@ from mapsam.camera import Size, check_intrinsics, check_pose, is_finite_pose
 from mapsam.errors import InputError
 from mapsam.mapping.blocks import BlockGrid, Field
 from mapsam.mapping.chunks import one_thread
+from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.config import MapConfig, check_sigma
 from mapsam.mapping.frame_input import TOUCH_ROWS, ArrayLike, prepare_frame
 from mapsam.mapping.integrate import integrate_frame, touched_slots
@@ -33,9 +34,16 @@ class SemanticMap:
     ``to_mesh`` exports the labelled surface. Works on any torch device.
     """
 
-    def __init__(self, config: MapConfig | None = None, device: str | torch.device = "cpu") -> None:
+    def __init__(
+        self,
+        config: MapConfig | None = None,
+        device: str | torch.device = "cpu",
+        compiled: bool | None = None,
+    ) -> None:
         self.config = (config or MapConfig()).validate()
         self.device = torch.device(device)
+        self.compiled = use_compiled(compiled, self.device)
+        """Integrate and ray cast with compiled loops (the CPU default) or torch operations."""
         cfg = self.config
         fields = {"tsdf": Field((), torch.float32), "weight": Field((), torch.float32)}
         self.model: MeasurementModel | None = None
@@ -78,12 +86,12 @@ class SemanticMap:
         rays = self._touch_rays(K, (w, h), stride) if h and w else None
         frame = prepare_frame(
             self.config, self.model, depth, pose, rays, stride, labels, probs, confidence,
-            self.device,
+            self.device, self.compiled,
         )  # fmt: skip
         if frame is None:
             self.counters["skipped_empty"] += 1
             return False
-        integrate_frame(self.grid, self.config, self.model, frame, K, pose)
+        integrate_frame(self.grid, self.config, self.model, frame, K, pose, self.compiled)
         self.counters["integrated"] += 1
         return True
 
@@ -93,7 +101,7 @@ class SemanticMap:
         frame seeing them would; returns how many blocks the map holds."""
         pts = torch.as_tensor(points, device=self.device).reshape(-1, 3).float()
         if pts.shape[0]:
-            touched_slots(self.grid, self.config, pts.T)
+            touched_slots(self.grid, self.config, pts.T, self.compiled)
         return self.grid.count
 
     def _camera_rays(self, K: np.ndarray, size: Size) -> torch.Tensor:
@@ -159,6 +167,7 @@ class SemanticMap:
                 rays,
                 want_probs,
                 max_depth,
+                self.compiled,
             )
         if smooth:
             result = smooth_render(result, smoothing_sigma)
