@@ -48,13 +48,14 @@ def march_rays(
     ``origin`` (3,) and ``dirs`` (3, N) are in voxels relative to the index corner, per metre
     of depth; ``skip`` maps cells to slot + 1 of a surface block or minus the blocks to the
     nearest one; ``tsdf`` is flat with NaN for unobserved voxels and block 0;
-    ``constants`` = (truncation in voxels, TSDF assumed where unobserved, 1e-3, 1e-6).
+    ``constants`` = (truncation in voxels, TSDF assumed where unobserved, the nudge past an
+    empty cube, the least slope a Newton step trusts).
     """
     shift = grid[0]
     res = np.float32(np.int64(1) << shift)
     half = res / np.float32(2.0)
     nv = np.int64(1) << (3 * shift)
-    trunc, unseen, nudge, flat = constants[0], constants[1], constants[2], constants[3]
+    trunc, unseen, nudge, min_slope = constants[0], constants[1], constants[2], constants[3]
     one, zero = np.float32(1.0), np.float32(0.0)
     n = dirs.shape[1]
     depth = np.zeros(n, dtype=np.float32)
@@ -121,7 +122,7 @@ def march_rays(
         dxy0, dxy1 = fma(d10 - d00, fy, d00), fma(d11 - d01, fy, d01)
         gx = fma(dxy1 - dxy0, fz, dxy0)
         slope = gx * dx + gy * dy + gz * dz
-        if not np.isnan(value) and slope < -flat:
+        if not np.isnan(value) and slope < -min_slope:
             t = t - value / slope
         t = min(max(t, t_prev), t_hit)
         depth[r] = t
