@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -364,6 +365,39 @@ def test_frozen_batch_norm_keeps_the_source_statistics(inputs, tmp_path):
     assert adapted.bn_domains == {}
     own, original = bn_state(adapted.model), bn_state(load_checkpoint(ckpt).model)
     assert all(torch.equal(own[k], original[k]) for k in own)
+
+
+def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs, tmp_path):
+    from mapsam.adaptation.sequence import MODEL_FILE
+    from mapsam.segmentation.inference import Labeler
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run, mix=0.0)
+    cfg.train_params, cfg.bn_lr = "bn", 1e-2
+    rec = adapt_sequence(scenes, ckpt, tmp_path / "run", cfg, [source], [source])
+    adapted = load_checkpoint(tmp_path / "run" / MODEL_FILE)
+    # Nothing the source domain uses moved: every weight and statistic is the checkpoint's.
+    assert _same_weights(adapted.model.state_dict(), load_checkpoint(ckpt).model.state_dict())
+    assert rec["final"]["source_val"] == rec["baseline"]["source_val"]
+    assert AdaptConfig(mode="independent", train_params="bn").merge_share() == 1, "kept whole"
+    stats = adapted.bn_domains["target_0"]
+    own = adapted.model.state_dict()
+    scale = [k for k in stats if k.endswith(".weight")]
+    assert scale and all(k[: -len("weight")] + "bias" in stats for k in scale)
+    assert any(not torch.equal(stats[k], own[k]) for k in scale), "the scale trained"
+    # A domain's scale and shift are applied at inference and the model's own put back after.
+    scene = Scene(scenes[0], size=SIZE)
+    rgb = np.stack([scene.read_rgb(i) for i in scene.frame_ids[:4]])
+    auto = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains)
+    plain = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
+    assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
+    assert _same_weights(adapted.model.state_dict(), own)
+    cfg.bn = "adapt"
+    with pytest.raises(InputError, match="needs --bn domain and no replay"):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "run2", cfg, [source], [source])
+    with pytest.raises(InputError, match="needs --bn domain and no replay"):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "run3",
+                       dataclasses.replace(config(labels_run), train_params="bn"))  # fmt: skip
 
 
 def test_only_independent_labelling_is_spread_over_workers(inputs):

@@ -318,6 +318,35 @@ def test_compiled_depth_checks_agree_with_the_torch_path():
     assert frames[1].points.shape[1] == usable.sum()
 
 
+def test_compiled_half_floats_convert_as_numpy():
+    """Scores are float16 bits in the loops: every half converts exactly, and float32 values
+    (ties, subnormals, overflow) round to the half numpy (and torch) gives."""
+    import numba
+
+    from mapsam.mapping.compiled import float_to_half, half_to_float
+
+    @numba.njit
+    def both(bits, values):
+        wide = np.empty(bits.size, np.float32)
+        narrow = np.empty(values.size, np.uint16)
+        for i in range(bits.size):
+            wide[i] = half_to_float(bits[i])
+        for i in range(values.size):
+            narrow[i] = float_to_half(values[i])
+        return wide, narrow
+
+    bits = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16)
+    rng = np.random.default_rng(0)
+    values = np.concatenate([
+        rng.normal(0, 300, 10000), rng.normal(0, 1e-5, 1000), [65504, 65520, 1e6, -1e6, 0.0],
+        np.arange(2049, 2100, 2, dtype=np.float64),  # halfway between halves: ties to even
+    ]).astype(np.float32)  # fmt: skip
+    wide, narrow = both(bits, values)
+    assert np.array_equal(wide, bits.view(np.float16).astype(np.float32), equal_nan=True)
+    with np.errstate(over="ignore"):  # 65520 and up round to inf, as intended
+        assert np.array_equal(narrow, values.astype(np.float16).view(np.uint16))
+
+
 def test_compiled_loops_are_for_the_cpu_only():
     assert use_compiled(None, torch.device("cpu")) and not use_compiled(None, torch.device("cuda"))
     assert not use_compiled(False, torch.device("cpu"))

@@ -28,6 +28,7 @@ LabelSource = Literal["refined", "pseudo"]
 
 AdaptMode = Literal["sequential", "independent"]
 BNMode = Literal["domain", "adapt", "frozen"]
+TrainedParams = Literal["all", "bn"]
 
 
 def _adapt_train() -> TrainConfig:
@@ -75,11 +76,22 @@ class AdaptConfig:
         "picked by the scene at inference; adapt = one set that follows training; "
         "frozen = the source statistics throughout",
     )
+    train_params: TrainedParams = option(
+        "all",
+        "which weights a scene trains: all; bn = only batch norm's scale and shift, kept per "
+        "domain beside its statistics (with --bn domain, no replay), so nothing the source "
+        "domain uses changes",
+    )
+    bn_lr: float = option(
+        1e-3,
+        "learning rate of --train-params bn (TENT's Adam 1e-3; the whole network's 1e-5 "
+        "barely moves batch norm's few weights)",
+    )
     merge: float | None = option(
         None,
         "share of the way from a scene's starting weights to its trained ones that the adapted "
         "network keeps (weight-space ensembling, WiSE-FT; 1 = the trained weights; default: "
-        "the mode's, 0.5 independent as measured, 1 sequential)",
+        "1 sequential or with --train-params bn, else 0.5 as measured)",
     )
     labels: LabelSource = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
@@ -105,10 +117,12 @@ class AdaptConfig:
         return 1.0 if self.mode == "sequential" else 0.0
 
     def merge_share(self) -> float:
-        """The share of the trained weights kept: the one given, else the mode's default."""
+        """The share of the trained weights kept: the one given, else the default: 1 when
+        sequential or when only batch norm trains (merging keeps the source, and then nothing
+        the source uses moves), else 0.5."""
         if self.merge is not None:
             return self.merge
-        return 1.0 if self.mode == "sequential" else 0.5
+        return 1.0 if self.mode == "sequential" or self.train_params == "bn" else 0.5
 
 
 @dataclass

@@ -391,10 +391,21 @@ def adapt_sequence(
     ckpt = load_checkpoint(checkpoint, device=device)
     model = ckpt.model
     source_weights = {k: v.clone() for k, v in model.state_dict().items()}
-    source_bn = bn_state(model)
-    domain_bn: dict[str, BNState] = {}
-    train_cfg = dataclasses.replace(cfg.train, freeze_bn=cfg.bn == "frozen")
     replay_cfg = dataclasses.replace(cfg.replay, mix=cfg.replay_mix())
+    only_bn = cfg.train_params == "bn"  # a domain's own scale and shift, nothing shared
+    if only_bn and (cfg.bn != "domain" or replay_cfg.mix > 0):
+        raise InputError(
+            "--train-params bn trains batch norm's scale and shift per domain: it needs --bn "
+            "domain and no replay (--mix 0; replayed frames would train nothing they use)"
+        )
+    source_bn = bn_state(model, affine=only_bn)
+    domain_bn: dict[str, BNState] = {}
+    train_cfg = dataclasses.replace(
+        cfg.train, freeze_bn=cfg.bn == "frozen", lr=cfg.bn_lr if only_bn else cfg.train.lr
+    )
+    if only_bn:
+        for name, p in model.named_parameters():
+            p.requires_grad_(name in source_bn)
     merge = cfg.merge_share()
     if not 0 <= merge <= 1:
         raise InputError(f"--merge {merge:g}: the share of the trained weights must be in [0, 1]")
@@ -501,7 +512,7 @@ def adapt_sequence(
             model.load_state_dict(merge_state(start_state, model.state_dict(), merge))
         adapted_bn = None
         if cfg.bn == "domain":  # keep the domain's statistics, give the model back the source's
-            adapted_bn = domain_bn[domain] = bn_state(model)
+            adapted_bn = domain_bn[domain] = bn_state(model, affine=only_bn)
             apply_bn_state(model, source_bn)
         step = {
             "scene": scene.name,

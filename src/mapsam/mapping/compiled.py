@@ -40,6 +40,32 @@ def fma(typingctx, a, b, c):
     return sig, codegen
 
 
+@intrinsic
+def half_to_float(typingctx, bits):
+    """The float32 value of a float16 given by its bits (uint16): numba has no CPU float16,
+    so half-float arrays are passed as their bits and converted with LLVM's ``fpext``."""
+    if bits != types.uint16:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.fpext(builder.bitcast(args[0], ir.HalfType()), ir.FloatType())
+
+    return types.float32(types.uint16), codegen
+
+
+@intrinsic
+def float_to_half(typingctx, value):
+    """The float16 bits (uint16) nearest a float32 (ties to even, as torch rounds a half
+    tensor's result): LLVM's ``fptrunc``."""
+    if value != types.float32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(builder.fptrunc(args[0], ir.HalfType()), ir.IntType(16))
+
+    return types.uint16(types.float32), codegen
+
+
 def use_compiled(compiled: bool | None, device: torch.device) -> bool:
     """``compiled`` when given (True only on the CPU), else: on the CPU yes, on CUDA no."""
     if compiled and device.type != "cpu":

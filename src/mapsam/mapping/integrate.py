@@ -87,7 +87,7 @@ def integrate_frame(
     if compiled:
         found = _integrate_compiled(grid, cfg, semantic, frame, K, block_cam, local_cam, slots)
         if semantic:
-            _fuse_labels(grid, model, frame, *found)
+            _fuse_compiled(grid, model, frame, *found)
         return int(slots.numel())
     per_chunk = max(1, chunk_length(device) // grid.voxels_per_block)
     measured = []
@@ -172,7 +172,8 @@ def _integrate_compiled(
     local_cam: torch.Tensor,
     slots: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_integrate_blocks` of all blocks in one compiled loop (CPU tensors)."""
+    """:func:`_integrate_blocks` of all blocks in one compiled loop (CPU tensors); the band
+    voxels come with their pixels."""
     w, h = frame.size
     trunc = cfg.truncation
     camera = np.array([K[0, 0], K[1, 1], K[0, 2] + 1.5, K[1, 2] + 1.5, w + 1.5, h + 1.5])
@@ -193,8 +194,7 @@ def _integrate_compiled(
         grid.data["tsdf"].numpy(),
         grid.data["weight"].numpy(),
     )
-    voxel, pix = torch.from_numpy(voxel), torch.from_numpy(pix)
-    return voxel, (frame.labels.index_select(0, pix) if hard else pix)
+    return torch.from_numpy(voxel), torch.from_numpy(pix)
 
 
 def _scalar(value: float, device: torch.device) -> torch.Tensor:
@@ -227,6 +227,34 @@ def _fuse_labels(
     offset.index_add_(0, voxel, torch.full_like(voxel, 1, dtype=offset.dtype), alpha=model.log_miss)
     if top.numel() and bool(top.max() >= RENORM_AT):
         _renormalise(scores, offset, voxel[top >= RENORM_AT], model)
+
+
+def _fuse_compiled(
+    grid: BlockGrid,
+    model: MeasurementModel,
+    frame: FrameTensors,
+    voxel: torch.Tensor,
+    pix: torch.Tensor,
+) -> None:
+    """:func:`_fuse_labels` as one compiled loop over the band voxels and their pixels
+    ``pix``, with the same float16 scores bit for bit (float32 scores take the torch update)."""
+    scores, offset = grid.flat("scores"), grid.flat("offset")
+    hard = frame.labels is not None
+    if scores.dtype != torch.float16:
+        _fuse_labels(grid, model, frame, voxel, frame.labels.index_select(0, pix) if hard else pix)
+        return
+    none = np.empty((0, scores.shape[1]), np.float32)  # the unused input
+    fused, top = kernels.fuse_labels(
+        voxel.numpy(),
+        pix.numpy(),
+        frame.labels.numpy() if hard else none.reshape(0),
+        none if hard else frame.scores.numpy(),
+        scores.numpy().view(np.uint16),
+        offset.numpy(),
+        np.float32(model.log_miss),
+    )
+    if top.size and top.max() >= RENORM_AT:
+        _renormalise(scores, offset, torch.from_numpy(fused[top >= RENORM_AT]), model)
 
 
 def _renormalise(

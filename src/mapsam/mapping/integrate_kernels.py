@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapsam.mapping.compiled import fma, jit
+from mapsam.mapping.compiled import float_to_half, fma, half_to_float, jit
 
 
 @jit
@@ -178,3 +178,54 @@ def usable_depth(
                 )
             count += 1
     return points[:, :count]
+
+
+@jit
+def fuse_labels(
+    voxel: np.ndarray,
+    pixel: np.ndarray,
+    labels: np.ndarray,
+    increments: np.ndarray,
+    scores: np.ndarray,
+    offset: np.ndarray,
+    log_miss: np.float32,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Kimera's update of band voxels (flat positions, each once) from their pixels: a hard
+    label (``labels``, float NYU40 ids, when not empty) adds 1 to its class score, else the
+    soft ``increments`` (pixels, C) float32 add to all (pixels whose row is all 0 are
+    skipped); every updated voxel's ``offset`` gains ``log_miss``. ``scores`` (voxels, C) are
+    float16 bits (uint16), rounded to half after each add as torch's half tensors are.
+    Returns the updated voxels and each one's highest score (for renormalising)."""
+    hard = labels.shape[0] > 0
+    n = voxel.shape[0]
+    classes = scores.shape[1]
+    kept = np.empty(n, dtype=np.int64)
+    top = np.empty(n, dtype=np.float32)
+    count = 0
+    for i in range(n):
+        v = voxel[i]
+        p = pixel[i]
+        if hard:
+            c = np.int64(labels[p]) - 1
+            new = float_to_half(half_to_float(scores[v, c]) + np.float32(1.0))
+            scores[v, c] = new
+            best = half_to_float(new)
+        else:
+            measured = False
+            for c in range(classes):
+                if increments[p, c] != 0:
+                    measured = True
+                    break
+            if not measured:
+                continue
+            best = -np.inf
+            for c in range(classes):
+                add = half_to_float(float_to_half(increments[p, c]))
+                new = float_to_half(half_to_float(scores[v, c]) + add)
+                scores[v, c] = new
+                best = max(best, half_to_float(new))
+        offset[v] += log_miss
+        kept[count] = v
+        top[count] = best
+        count += 1
+    return kept[:count], top[:count]

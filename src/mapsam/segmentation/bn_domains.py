@@ -7,12 +7,14 @@ target's statistics serve the target while the source keeps its own, so much of 
 where it was made and the source does not pay for it. A checkpoint holds the model's own
 statistics (the source's) in its weights and the adapted ones under ``bn_domains``
 (domain name -> buffer name -> tensor); :class:`mapsam.segmentation.inference.Labeler`
-applies the set of the scene it processes.
+applies the set of the scene it processes. A set may also hold batch norm's scale and shift
+(``affine``): then a domain has its own of those too, as in domain-specific batch norm (Chang
+et al., "Domain-Specific Batch Normalization for Unsupervised Domain Adaptation").
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from functools import partial
@@ -28,36 +30,46 @@ SOURCE = "source"
 """The name of the model's own statistics."""
 
 
-def bn_state(model: nn.Module) -> BNState:
-    """Copies of every batch-norm running statistic, keyed as in ``model.state_dict()``."""
+STATISTICS = ("running_mean", "running_var", "num_batches_tracked")
+AFFINE = ("weight", "bias")
+
+
+def bn_state(model: nn.Module, affine: bool = False) -> BNState:
+    """Copies of every batch-norm running statistic (and with ``affine`` its scale and shift),
+    keyed as in ``model.state_dict()``."""
     out = {}
     for name, m in model.named_modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            for buf in ("running_mean", "running_var", "num_batches_tracked"):
-                value = getattr(m, buf)
+            for key in STATISTICS + (AFFINE if affine else ()):
+                value = getattr(m, key)
                 if value is not None:
-                    out[f"{name}.{buf}" if name else buf] = value.detach().clone()
+                    out[f"{name}.{key}" if name else key] = value.detach().clone()
     return out
+
+
+def _tensors(model: nn.Module, keys: Iterable[str]) -> dict[str, torch.Tensor]:
+    """The model's buffers and parameters named ``keys``; a key it lacks is refused."""
+    held = dict(model.named_buffers()) | dict(model.named_parameters())
+    missing = [k for k in keys if k not in held]
+    if missing:
+        raise InputError(f"batch-norm statistics do not fit the model: no tensor {missing[0]!r}")
+    return {k: held[k] for k in keys}
 
 
 def apply_bn_state(model: nn.Module, state: Mapping[str, torch.Tensor]) -> None:
     """Write a :func:`bn_state` into ``model`` (same architecture), in place."""
-    buffers = dict(model.named_buffers())
-    missing = [k for k in state if k not in buffers]
-    if missing:
-        raise InputError(f"batch-norm statistics do not fit the model: no buffer {missing[0]!r}")
     with torch.no_grad():
-        for k, v in state.items():
-            buffers[k].copy_(v.to(buffers[k].device, buffers[k].dtype))
+        for k, t in _tensors(model, state).items():
+            t.copy_(state[k].to(t.device, t.dtype))
 
 
 @contextmanager
 def using_bn(model: nn.Module, state: Mapping[str, torch.Tensor] | None) -> Iterator[nn.Module]:
-    """The model with ``state`` applied inside the block, its own statistics restored after."""
+    """The model with ``state`` applied inside the block, its own values restored after."""
     if state is None:
         yield model
         return
-    own = bn_state(model)
+    own = {k: t.detach().clone() for k, t in _tensors(model, state).items()}
     apply_bn_state(model, state)
     try:
         yield model

@@ -61,7 +61,8 @@ class Checkpoint:
     metrics: dict[str, Any] = field(default_factory=dict)
     train_state: dict[str, Any] | None = None
     bn_domains: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
-    """Batch-norm statistics per adapted domain (see :mod:`mapsam.segmentation.bn_domains`)."""
+    """Batch-norm statistics (and scale and shift, where trained per domain) per adapted domain
+    (see :mod:`mapsam.segmentation.bn_domains`)."""
 
 
 def save_checkpoint(
@@ -75,7 +76,8 @@ def save_checkpoint(
     bn_domains: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
 ) -> None:
     """Write mapsam's format atomically; ``half`` stores float weights as float16 (half size).
-    ``bn_domains`` (kept in float32: a few kB) are batch-norm statistics per domain."""
+    ``bn_domains`` (kept in float32: a few hundred kB at most) are batch-norm statistics per
+    domain, and with them the domain's own scale and shift where it has them."""
     state = {
         k: v.detach().to("cpu", torch.float16 if half and v.is_floating_point() else None)
         for k, v in model.state_dict().items()
