@@ -8,7 +8,9 @@
 #     network kept half-way between the source and the trained weights, --merge 0.5, and the
 #     trained weights scored beside it): refined labels with batch norm per domain (and, from
 #     the same training, adapted in one set) or frozen; pseudo-labels; refined with source
-#     frames replayed 1:1 (--mix 1, from a pool of a quarter of the source training frames)
+#     frames replayed 1:1 (--mix 1, from a pool of a quarter of the source training frames);
+#     only batch norm trained, per domain (--train-params bn, trained weights kept), refined
+#     or pseudo-labels
 #   sequential (scene after scene with replay of earlier scenes and 10% of the source set):
 #     refined labels with batch norm per domain or adapted in one set; pseudo-labels
 # RUNS="name ..." runs only those (see ALL below); the report takes every finished run.
@@ -49,6 +51,8 @@ ALL=(
     "independent_refined_bn_frozen|--mode independent --labels refined --bn frozen|independent, refined, BN frozen, merged 0.5"
     "sequential_refined_bn_adapt|--mode sequential --labels refined --bn adapt|sequential + replay, refined, BN adapted"
     "sequential_pseudo|--mode sequential --labels pseudo --bn domain|sequential + replay, pseudo, BN per domain"
+    "independent_refined_bn_only|--mode independent --labels refined --bn domain --train-params bn|independent, refined, only BN trained, per domain"
+    "independent_pseudo_bn_only|--mode independent --labels pseudo --bn domain --train-params bn|independent, pseudo, only BN trained, per domain"
 )
 RUNS=${RUNS:-all}  # e.g. RUNS="independent_refined independent_pseudo"
 DONE=()
