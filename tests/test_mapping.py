@@ -412,3 +412,19 @@ def test_render_smoothing_is_exact_on_the_map_posterior(room_map):
     assert 0 < (smooth.label != plain.label).sum() < 0.05 * hit.sum()
     with pytest.raises(InputError, match="smoothing_sigma"):
         RenderConfig(smoothing_sigma=float("nan"))
+
+
+def test_storage_reserved_up_front_gives_the_same_map():
+    room = furnished_room()
+    frames = room.frames(orbit_poses(room, 4), pinhole(SIZE), SIZE)
+    grown, reserved = SemanticMap(), SemanticMap(initial_blocks=5000)
+    assert reserved.grid.capacity == 5000
+    for m in (grown, reserved):
+        for f in frames:
+            m.integrate(f.depth, f.K_depth, f.pose, labels=f.gt)
+    n = grown.grid.count
+    assert reserved.grid.count == n and reserved.grid.capacity == 5000  # it never grew
+    for name, tensor in grown.grid.data.items():
+        assert torch.equal(tensor[:n], reserved.grid.data[name][:n]), name
+    with pytest.raises(InputError, match="initial_blocks"):
+        SemanticMap(initial_blocks=0)

@@ -1,13 +1,20 @@
-"""Choosing where tensors live: CUDA when present, never assumed."""
+"""Choosing where tensors live (CUDA when present, never assumed) and how many CPU threads
+small operations get."""
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import random
+from collections.abc import Callable, Iterator
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 
 from mapsam.errors import InputError
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 def pick_device(name: str = "auto") -> torch.device:
@@ -26,3 +33,32 @@ def seed_everything(seed: int) -> np.random.Generator:
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
+
+
+@contextlib.contextmanager
+def single_threaded() -> Iterator[None]:
+    """torch CPU operations run on the calling thread inside (restored on exit).
+
+    For many small operations: splitting them across cores gains little, and on a machine whose
+    cores are shared (or are hyperthreads of one core) the waiting threads' spinning makes each
+    one several times slower (SAM's prompt decoder: 138 ms for one prompt on 2 threads, 43 ms
+    on one; mapping's per-block passes likewise)."""
+    threads = torch.get_num_threads()
+    if threads > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if threads > 1:
+            torch.set_num_threads(threads)
+
+
+def one_thread(fn: F) -> F:
+    """Decorator: run ``fn`` inside :func:`single_threaded`."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with single_threaded():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]

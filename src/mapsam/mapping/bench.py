@@ -24,10 +24,13 @@ import torch
 from mapsam.camera import Size, format_size, parse_size
 from mapsam.data.frame import Frame
 from mapsam.device import pick_device
+from mapsam.mapping.blocks import INITIAL_BLOCKS
 from mapsam.mapping.config import MapConfig
 from mapsam.mapping.semantic_map import SemanticMap
 
 ROOM_FOR_MEMORY = (10.0, 10.0, 3.0)
+OPEN3D_BLOCKS = 20000
+"""Blocks Open3D's grid allocates before its timer starts (its ``block_count``)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -86,9 +89,15 @@ def _sync(device: torch.device) -> None:
 
 
 def _time_integrate(
-    cfg: MapConfig, frames: list[Frame], device, labels: bool, compiled: bool | None = None
+    cfg: MapConfig,
+    frames: list[Frame],
+    device,
+    labels: bool,
+    compiled: bool | None = None,
+    blocks: int = INITIAL_BLOCKS,
 ) -> tuple:
-    m = SemanticMap(cfg, device, compiled)
+    """The map and the seconds its integration took; ``blocks``: storage allocated before."""
+    m = SemanticMap(cfg, device, compiled, blocks)
     _sync(device)
     start = time.perf_counter()
     for f in frames:
@@ -136,7 +145,7 @@ def _open3d(cfg: MapConfig, frames: list[Frame], renders: list[Frame], size: Siz
             attr_channels=((1), (1)),
             voxel_size=cfg.voxel_size,
             block_resolution=cfg.block_resolution,
-            block_count=20000,
+            block_count=OPEN3D_BLOCKS,
             device=o3c.Device("CPU:0"),
         )
 
@@ -229,10 +238,16 @@ def _bench_one(
         geo_cfg = MapConfig(voxel_size=voxel, semantics=False)
         _, geo_s = _time_integrate(geo_cfg, frames, device, False)
         m, sem_s = _time_integrate(cfg, frames, device, True)
+        # storage allocated up front, as Open3D's is: its block count for geometry, and for
+        # the 40-class map (about 40 kB a block) the blocks these frames need
+        _, geo_reserved_s = _time_integrate(geo_cfg, frames, device, False, blocks=OPEN3D_BLOCKS)
+        _, sem_reserved_s = _time_integrate(cfg, frames, device, True, blocks=m.grid.count)
         quality = _render_quality(m, renders, size)
         rates = {
             "geometry_integrate_fps": len(frames) / geo_s,
             "semantic_integrate_fps": len(frames) / sem_s,
+            "geometry_integrate_reserved_fps": len(frames) / geo_reserved_s,
+            "semantic_integrate_reserved_fps": len(frames) / sem_reserved_s,
             "render_fps": quality.pop("render_fps"),
         }
         run_.update(quality)
@@ -254,9 +269,10 @@ def _bench_one(
     run_["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if have_open3d:
         run_["open3d"] = o3
-        run_["geometry_integrate_vs_open3d"] = (
-            best["geometry_integrate_fps"] / best["open3d_integrate_fps"]
-        )
+        for key in ("geometry_integrate", "geometry_integrate_reserved"):
+            run_[f"{key}_vs_open3d"] = best[f"{key}_fps"] / best["open3d_integrate_fps"]
+        for key in ("semantic_integrate", "semantic_integrate_reserved"):
+            run_[f"{key}_vs_open3d_geometry"] = best[f"{key}_fps"] / best["open3d_integrate_fps"]
         run_["render_vs_open3d_depth_only"] = best["render_fps"] / best["open3d_render_fps"]
     if torch_ops:
         for key in ("geometry_integrate_fps", "semantic_integrate_fps", "render_fps"):

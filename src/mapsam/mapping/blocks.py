@@ -24,6 +24,8 @@ MAX_INDEX_CELLS = 1 << 22
 plus 128 MiB of half-block stamps); cell numbers stay exact in float32 (ray casting computes
 them so), and a larger extent is a bug in the poses."""
 GROWTH = 2
+INITIAL_BLOCKS = 256
+"""Blocks of storage a new grid holds (a room at 5 cm needs about 1000)."""
 INDEX_MARGIN = 4
 """Blocks of slack added on each side when the index grows, so that it rarely grows again;
 the outermost layer is never allocated, so rays clipped to the inner box need no bounds test."""
@@ -62,7 +64,7 @@ class BlockGrid:
         resolution: int,
         fields: dict[str, Field],
         device: torch.device,
-        capacity: int = 256,
+        capacity: int = INITIAL_BLOCKS,
     ) -> None:
         self.resolution = resolution
         self.shift = resolution.bit_length() - 1

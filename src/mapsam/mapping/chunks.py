@@ -1,4 +1,4 @@
-"""Splitting vectorised work into cache-sized chunks, run on one thread.
+"""Splitting vectorised work into cache-sized chunks (run on one thread: mapsam.device).
 
 On this kind of CPU a torch pass over 16k floats costs ~0.3 ns per element, over 1M floats
 ~1.8 ns: a chunk's temporaries must stay in the core's cache. Chunks of 16k elements keep them
@@ -12,14 +12,9 @@ the opposite, few large launches: on CUDA a chunk is everything.
 
 from __future__ import annotations
 
-import contextlib
-import functools
-from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from collections.abc import Iterator
 
 import torch
-
-F = TypeVar("F", bound=Callable[..., Any])
 
 CHUNK = 32768
 """Elements per chunk on the CPU."""
@@ -33,27 +28,3 @@ def chunks(n: int, length: int) -> Iterator[slice]:
     """Consecutive slices covering ``range(n)``, each at most ``length`` long."""
     for start in range(0, n, length):
         yield slice(start, min(n, start + length))
-
-
-@contextlib.contextmanager
-def single_threaded() -> Iterator[None]:
-    """torch CPU operations run on the calling thread inside (restored on exit)."""
-    threads = torch.get_num_threads()
-    if threads > 1:
-        torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        if threads > 1:
-            torch.set_num_threads(threads)
-
-
-def one_thread(fn: F) -> F:
-    """Decorator: run ``fn`` inside :func:`single_threaded`."""
-
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        with single_threaded():
-            return fn(*args, **kwargs)
-
-    return wrapper  # type: ignore[return-value]

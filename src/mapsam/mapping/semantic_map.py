@@ -11,9 +11,9 @@ import numpy as np
 import torch
 
 from mapsam.camera import Size, check_intrinsics, check_pose, is_finite_pose
+from mapsam.device import one_thread
 from mapsam.errors import InputError
-from mapsam.mapping.blocks import BlockGrid, Field
-from mapsam.mapping.chunks import one_thread
+from mapsam.mapping.blocks import INITIAL_BLOCKS, BlockGrid, Field
 from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.config import MapConfig, check_sigma
 from mapsam.mapping.frame_input import TOUCH_ROWS, ArrayLike, prepare_frame
@@ -39,7 +39,13 @@ class SemanticMap:
         config: MapConfig | None = None,
         device: str | torch.device = "cpu",
         compiled: bool | None = None,
+        initial_blocks: int = INITIAL_BLOCKS,
     ) -> None:
+        """``initial_blocks``: storage allocated and zeroed now (it doubles when full). A caller
+        that knows how many blocks a scene needs (Open3D asks it as ``block_count``) keeps the
+        growth, and the first touch of fresh memory, out of integration."""
+        if initial_blocks < 1:
+            raise InputError(f"initial_blocks {initial_blocks}: must be at least 1")
         self.config = (config or MapConfig()).validate()
         self.device = torch.device(device)
         self.compiled = use_compiled(compiled, self.device)
@@ -52,7 +58,7 @@ class SemanticMap:
             dtype = getattr(torch, cfg.semantic_dtype)
             fields["scores"] = Field((cfg.num_classes,), dtype)
             fields["offset"] = Field((), torch.float32)
-        self.grid = BlockGrid(cfg.block_resolution, fields, self.device)
+        self.grid = BlockGrid(cfg.block_resolution, fields, self.device, initial_blocks)
         self.counters: Counter[str] = Counter()
         """frames integrated / skipped (non-finite pose, no usable depth)."""
         self._rays: dict[tuple, torch.Tensor] = {}

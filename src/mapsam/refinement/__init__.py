@@ -3,7 +3,8 @@
 Entry points: :func:`prepare_frame` (embed a frame once), :func:`refine` (one strategy on a
 prepared frame), :func:`refine_image` (both in one call), :class:`RefineConfig` (strategy,
 thesis preset, overrides and rejection switches) and the backends ``MinisamSegmenter``
-(default, ONNX) and ``Sam2Segmenter`` (``sam2`` package, user-given weights).
+(default, ONNX), ``MinisamTorchSegmenter`` (the same weights in torch at another encoder input
+size) and ``Sam2Segmenter`` (``sam2`` package, user-given weights).
 """
 
 from mapsam.refinement.config import RefineConfig, StrategyOptions, parse_preset

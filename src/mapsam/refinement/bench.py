@@ -11,6 +11,8 @@ decoder call (the decoder as shipped) and ``one_per_call_total_ms`` is the frame
 total with it. ``overlapped_ms_per_frame`` runs the same frames through the pipeline's loop,
 which embeds the next frame while this one decodes (:mod:`mapsam.refinement.overlap`): the mean
 time between consecutive refined frames after the first, i.e. a long run's wall time per frame.
+Every figure is measured for each ``--encoder-sizes`` entry (1024: onnxruntime; others: the same
+weights in torch, :mod:`mapsam.refinement.minisam_torch`), one after the other in one run.
 """
 
 from __future__ import annotations
@@ -25,9 +27,11 @@ import numpy as np
 from mapsam.camera import Size, format_size, parse_size
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
-from mapsam.refinement.minisam import MAX_BATCH
+from mapsam.refinement.minisam import INPUT_SIZE, MAX_BATCH
+from mapsam.refinement.minisam_torch import TORCH_BATCH
 from mapsam.refinement.overlap import FrameInputs, refine_frames
 from mapsam.refinement.refiner import prepare_frame, refine
+from mapsam.refinement.segmenter import available_cores
 from mapsam.refinement.shapes import blocky, render_shapes
 
 LABEL_SIZE = (320, 240)
@@ -48,22 +52,64 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--preset", default=DEFAULT_PRESET, help="calc preset (default: %(default)s)"
     )
-    parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
+    parser.add_argument(
+        "--encoder-sizes",
+        type=int,
+        nargs="+",
+        default=[INPUT_SIZE, 512],
+        help=f"SAM encoder input sides (default: {INPUT_SIZE} 512)",
+    )
+    parser.add_argument("--threads", type=int, default=None, help="onnxruntime / torch threads")
     parser.add_argument(
         "--decoder-batch",
         type=int,
         default=None,
-        help=f"prompts per decoder call (default: {MAX_BATCH} on CUDA, 1 on the CPU)",
+        help=f"prompts per decoder call (default: onnxruntime {MAX_BATCH} on CUDA, 1 on the CPU; "
+        f"torch {TORCH_BATCH})",
     )
     parser.add_argument("--model-dir", default=None, help="model cache root (see mapsam refine)")
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from mapsam.refinement.minisam import MinisamSegmenter
-
-    segmenter = MinisamSegmenter(args.model_dir, threads=args.threads, max_batch=args.decoder_batch)
-    one_per_call = MinisamSegmenter(args.model_dir, threads=args.threads, max_batch=1)
     start = time.perf_counter()
+    per_encoder = {}
+    for encoder_size in args.encoder_sizes:
+        segmenter, one_per_call = _segmenters(args, encoder_size)
+        per_encoder[str(encoder_size)] = {
+            "backend": segmenter.model_id,
+            "decoder_batch": segmenter.max_batch,
+            "per_frame": _measure(args, segmenter, one_per_call),
+        }
+    return {
+        "threads": args.threads or available_cores(),
+        "preset": args.preset,
+        "frames_per_size": args.frames,
+        "label_size": format_size(LABEL_SIZE),
+        "per_encoder_size": per_encoder,
+        "wall_seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def _segmenters(args: argparse.Namespace, encoder_size: int):
+    """The segmenter as configured, and one that decodes one prompt per call."""
+    if encoder_size == INPUT_SIZE:
+        from mapsam.refinement.minisam import MinisamSegmenter
+
+        def make(batch):
+            return MinisamSegmenter(args.model_dir, threads=args.threads, max_batch=batch)
+
+    else:
+        from mapsam.refinement.minisam_torch import MinisamTorchSegmenter
+
+        def make(batch):
+            return MinisamTorchSegmenter(
+                args.model_dir, encoder_size, threads=args.threads, max_batch=batch or TORCH_BATCH
+            )
+
+    return make(args.decoder_batch), make(1)
+
+
+def _measure(args: argparse.Namespace, segmenter, one_per_call) -> dict[str, Any]:
     results: dict[str, Any] = {}
     for size in args.sizes:
         acc: dict[str, dict[str, list[float]]] = {s: {} for s in args.strategies}
@@ -95,16 +141,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             cfg = RefineConfig(strategy=strategy, preset=args.preset, sam_size=size)
             mean["overlapped_ms_per_frame"] = round(_overlapped_ms(segmenter, frames, cfg), 1)
             results[f"{strategy}@{format_size(size)}"] = mean
-    return {
-        "backend": segmenter.model_id,
-        "threads": segmenter.threads,
-        "decoder_batch": segmenter.max_batch,
-        "preset": args.preset,
-        "frames_per_size": args.frames,
-        "label_size": format_size(LABEL_SIZE),
-        "per_frame": results,
-        "wall_seconds": round(time.perf_counter() - start, 1),
-    }
+    return results
 
 
 def _frame(size: Size, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -52,13 +52,13 @@ MAX_BATCH = 16
 prompt for its 1024x1024 upsampling, plus one at the image size)."""
 
 
-def preprocess(rgb: np.ndarray) -> np.ndarray:
-    """HxWx3 uint8 -> 1x3x1024x1024 float32: resize longest side, normalise, pad bottom/right."""
+def preprocess(rgb: np.ndarray, size: int = INPUT_SIZE) -> np.ndarray:
+    """HxWx3 uint8 -> 1x3xSxS float32: resize longest side to S, normalise, pad bottom/right."""
     h, w = rgb.shape[:2]
-    scale = INPUT_SIZE / max(h, w)
+    scale = size / max(h, w)
     new_w, new_h = round(w * scale), round(h * scale)
     resized = cv2.resize(rgb, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
-    x = np.zeros((1, 3, INPUT_SIZE, INPUT_SIZE), np.float32)
+    x = np.zeros((1, 3, size, size), np.float32)
     x[0, :, :new_h, :new_w] = ((resized.astype(np.float32) - MEAN) / STD).transpose(2, 0, 1)
     return x
 
@@ -161,7 +161,7 @@ class MinisamSegmenter(PromptableSegmenter):
             "has_mask_input": np.zeros(1, np.float32),
             "orig_im_size": np.array([h, w], np.float32),
         }
-        for index in self._batches(prompts):
+        for index in prompt_batches(prompts, self.max_batch):
             points = [decoder_points(prompts[i], scale) for i in index]
             feeds["point_coords"] = np.concatenate([coords for coords, _ in points])
             feeds["point_labels"] = np.concatenate([labels for _, labels in points])
@@ -170,13 +170,14 @@ class MinisamSegmenter(PromptableSegmenter):
             scores[index] = iou[:, 0]
         return MaskBatch(masks, scores)
 
-    def _batches(self, prompts: Sequence[Prompt]) -> list[list[int]]:
-        """Prompt indices in decoder calls: one kind (so one point count) per call, in order."""
-        by_kind: dict[str, list[int]] = {}
-        for i, prompt in enumerate(prompts):
-            by_kind.setdefault(prompt.kind, []).append(i)
-        return [
-            index[start : start + self.max_batch]
-            for index in by_kind.values()
-            for start in range(0, len(index), self.max_batch)
-        ]
+
+def prompt_batches(prompts: Sequence[Prompt], max_batch: int) -> list[list[int]]:
+    """Prompt indices in decoder calls: one kind (so one point count) per call, in order."""
+    by_kind: dict[str, list[int]] = {}
+    for i, prompt in enumerate(prompts):
+        by_kind.setdefault(prompt.kind, []).append(i)
+    return [
+        index[start : start + max_batch]
+        for index in by_kind.values()
+        for start in range(0, len(index), max_batch)
+    ]
