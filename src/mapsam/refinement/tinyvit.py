@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from mapsam.errors import InputError
 from mapsam.refinement.onnx_weights import GraphWeights
 
 EMBED_STRIDE = 16
@@ -122,7 +123,7 @@ class TinyViTEncoder:
     def __call__(self, image: torch.Tensor) -> torch.Tensor:
         x = image.to(self.device, torch.float32, memory_format=torch.channels_last)
         if x.shape[-1] % EMBED_STRIDE or x.shape[-2] % EMBED_STRIDE:
-            raise ValueError(f"input {tuple(x.shape)}: sides must be multiples of {EMBED_STRIDE}")
+            raise InputError(f"input {tuple(x.shape)}: sides must be multiples of {EMBED_STRIDE}")
         x = gelu(F.conv2d(x, *self.patch[0], stride=2, padding=1))
         x = F.conv2d(x, *self.patch[1], stride=2, padding=1)
         for stage, blocks, merge in zip(STAGES, self.stages, self.merges, strict=True):
