@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from mapsam.errors import InputError
+from mapsam.mapping.integrate_kernels import allocate_slots
 
 MAX_INDEX_CELLS = 1 << 22
 """Largest coarse index (e.g. 256 x 256 x 64 blocks: 60 x 60 x 15 m at 3 cm voxels, 32 MiB
@@ -188,6 +189,19 @@ class BlockGrid:
             self.count += fresh.numel()
             slots = self.index[cells]
         return slots
+
+    def allocate_cells(self, cells: np.ndarray) -> np.ndarray:
+        """:meth:`slots_of_cells` with ``allocate`` as one compiled loop (a CPU grid), which
+        gives the same slots."""
+        while True:
+            slots, added = allocate_slots(
+                cells, self.index.numpy(), self.coords.numpy(), self.count,
+                self.origin.numpy(), self.dims.numpy(),
+            )  # fmt: skip
+            if added >= 0:
+                self.count += added
+                return slots
+            self._reserve(self.count - added)
 
     def _blocks_of_cells(self, cells: torch.Tensor) -> torch.Tensor:
         sx, sy = self._dims_list[1] * self._dims_list[2], self._dims_list[2]

@@ -69,19 +69,20 @@ def prepare_frame(
     h, w = d.shape
     hard = model is not None and labels is not None
     planes = torch.empty((3 if hard else 2, h + 2, w + 2), device=device)
-    for border in (planes[:, 0], planes[:, -1], planes[:, :, 0], planes[:, :, -1]):
-        border.zero_()
-    rot = torch.from_numpy(pose[:3, :3]).float().to(device)
-    centre = torch.from_numpy(pose[:3, 3]).float().to(device)
     if use_compiled(compiled, device):
         depth_range = np.array([cfg.min_depth, cfg.max_depth], dtype=np.float32)
         inverse_square = cfg.weighting == "inverse_square"
+        rot = np.ascontiguousarray(pose[:3, :3], dtype=np.float32)
         found = kernels.usable_depth(
             d.float().numpy(), depth_range, inverse_square, planes.numpy(), stride,
-            touch_rays.numpy(), rot.numpy(), centre.numpy(),
+            touch_rays.numpy(), rot, pose[:3, 3].astype(np.float32),
         )  # fmt: skip
         points = torch.from_numpy(found)
     else:
+        for border in (planes[:, 0], planes[:, -1], planes[:, :, 0], planes[:, :, -1]):
+            border.zero_()
+        rot = torch.from_numpy(pose[:3, :3]).float().to(device)
+        centre = torch.from_numpy(pose[:3, 3]).float().to(device)
         points = _usable_depth(cfg, d, planes, stride, touch_rays, rot, centre)
     if points.shape[1] == 0:
         return None

@@ -40,12 +40,12 @@ def touched_slots(
     device = points.device
     if use_compiled(compiled, device):
         scale = np.float32(2.0 / cfg.block_size)
-        half = kernels.half_block_cells(points.contiguous().numpy(), scale)
-        grid.ensure_box(((half.min(1) >> 1) - 1).tolist(), ((half.max(1) >> 1) + 1).tolist())
+        half, lo, hi = kernels.half_block_cells(points.contiguous().numpy(), scale)
+        grid.ensure_box((lo - 1).tolist(), (hi + 1).tolist())
         cells = kernels.touched_cells(
             half, grid.origin.numpy(), grid.strides.numpy(), *grid.stamps_for_kernels()
         )
-        return grid.slots_of_cells(torch.from_numpy(cells), allocate=True)
+        return torch.from_numpy(grid.allocate_cells(cells))
     half = (points * (2.0 / cfg.block_size)).floor_()  # half-block cells
     blocks = (half * 0.5).floor_()
     octant = half.sub_(blocks * 2)  # 0 / 1 per axis: lower / upper half of the block
@@ -77,18 +77,18 @@ def integrate_frame(
     if slots.numel() == 0:
         return 0
     grid.version += 1
+    semantic = model is not None and (frame.labels is not None or frame.scores is not None)
+    if compiled:
+        found = _integrate_compiled(grid, cfg, semantic, frame, K, pose, slots)
+        if semantic:
+            _fuse_compiled(grid, model, frame, *found)
+        return int(slots.numel())
     device = grid.device
     rot = torch.from_numpy(pose[:3, :3]).to(device)
     # camera coordinates of voxel centres = block part + in-block part, both rotated
     origins = grid.voxel_origins(slots).to(torch.float64) * cfg.voxel_size
     block_cam = ((origins - torch.from_numpy(pose[:3, 3]).to(device)) @ rot).float().T
     local_cam = (((grid.local.to(torch.float64) + 0.5) * cfg.voxel_size) @ rot).float().T
-    semantic = model is not None and (frame.labels is not None or frame.scores is not None)
-    if compiled:
-        found = _integrate_compiled(grid, cfg, semantic, frame, K, block_cam, local_cam, slots)
-        if semantic:
-            _fuse_compiled(grid, model, frame, *found)
-        return int(slots.numel())
     per_chunk = max(1, chunk_length(device) // grid.voxels_per_block)
     measured = []
     for part in chunks(slots.numel(), per_chunk):
@@ -168,21 +168,22 @@ def _integrate_compiled(
     semantic: bool,
     frame: FrameTensors,
     K: np.ndarray,
-    block_cam: torch.Tensor,
-    local_cam: torch.Tensor,
+    pose: np.ndarray,
     slots: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`_integrate_blocks` of all blocks in one compiled loop (CPU tensors); the band
-    voxels come with their pixels."""
+    """:func:`_integrate_blocks` of all blocks in one compiled loop (CPU tensors), which also
+    places the voxels in the camera; the band voxels come with their pixels."""
     w, h = frame.size
     trunc = cfg.truncation
     camera = np.array([K[0, 0], K[1, 1], K[0, 2] + 1.5, K[1, 2] + 1.5, w + 1.5, h + 1.5])
     limits = np.array([trunc, 1 / trunc, 1 / (trunc - cfg.voxel_size), cfg.max_weight, 1e-6, 1e-20])
     hard = frame.labels is not None
     voxel, pix = kernels.update_voxels(
-        block_cam.contiguous().numpy(),
-        local_cam.contiguous().numpy(),
+        grid.coords.numpy(),
         slots.numpy(),
+        grid.shift,
+        cfg.voxel_size,
+        pose,
         frame.depth.numpy(),
         frame.weight.numpy(),
         frame.labels.numpy() if hard else frame.depth.numpy()[:0],

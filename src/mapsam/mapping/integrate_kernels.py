@@ -16,15 +16,26 @@ from mapsam.mapping.compiled import float_to_half, fma, half_to_float, jit
 
 
 @jit
-def half_block_cells(points: np.ndarray, scale: np.float32) -> np.ndarray:
-    """Half-block cell coordinates (3, N) int64 of world points (3, N) float32:
-    floor(point * scale), scale = 2 / block size."""
+def half_block_cells(
+    points: np.ndarray, scale: np.float32
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-block cell coordinates (3, N) int64 of world points (3, N >= 1) float32:
+    floor(point * scale), scale = 2 / block size; and the lowest and highest block coordinate
+    per axis (3,) among them."""
     n = points.shape[1]
     out = np.empty((3, n), dtype=np.int64)
+    lo = np.empty(3, dtype=np.int64)
+    hi = np.empty(3, dtype=np.int64)
     for a in range(3):
+        low = high = np.int64(np.floor(points[a, 0] * scale))
         for i in range(n):
-            out[a, i] = np.int64(np.floor(points[a, i] * scale))
-    return out
+            h = np.int64(np.floor(points[a, i] * scale))
+            out[a, i] = h
+            low = min(low, h)
+            high = max(high, h)
+        lo[a] = low >> 1
+        hi[a] = high >> 1
+    return out, lo, hi
 
 
 @jit
@@ -71,10 +82,50 @@ def touched_cells(
 
 
 @jit
+def allocate_slots(
+    cells: np.ndarray,
+    index: np.ndarray,
+    coords: np.ndarray,
+    count: int,
+    origin: np.ndarray,
+    dims: np.ndarray,
+) -> tuple[np.ndarray, int]:
+    """Storage slots of distinct index cells, allocating missing blocks from slot ``count`` on
+    in ascending cell order (as ``BlockGrid.slots_of_cells``): writes ``index`` and the new
+    blocks' ``coords`` and returns the slots and how many were allocated. When ``coords``
+    (capacity, 3) has no room for them it writes nothing and returns minus that number."""
+    n = cells.shape[0]
+    slots = np.empty(n, dtype=np.int64)
+    fresh = np.empty(n, dtype=np.int64)
+    added = 0
+    for i in range(n):
+        slots[i] = index[cells[i]]
+        if slots[i] < 0:
+            fresh[added] = cells[i]
+            added += 1
+    if added == 0:
+        return slots, 0
+    if count + added > coords.shape[0]:
+        return slots, -added
+    fresh = np.sort(fresh[:added])
+    for j in range(added):
+        index[fresh[j]] = count + j
+        rest = fresh[j]
+        for a in range(2, -1, -1):  # cell = (x * dims[1] + y) * dims[2] + z
+            coords[count + j, a] = rest % dims[a] + origin[a]
+            rest //= dims[a]
+    for i in range(n):
+        slots[i] = index[cells[i]]
+    return slots, added
+
+
+@jit
 def update_voxels(
-    block_cam: np.ndarray,
-    local_cam: np.ndarray,
+    coords: np.ndarray,
     slots: np.ndarray,
+    shift: int,
+    voxel: float,
+    pose: np.ndarray,
     depth: np.ndarray,
     weight: np.ndarray,
     labels: np.ndarray,
@@ -86,32 +137,47 @@ def update_voxels(
     tsdf: np.ndarray,
     weights: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """TSDF update of the blocks at ``slots`` (their voxel centres in camera coordinates are
-    ``block_cam`` (3, B) + ``local_cam`` (3, R^3)); returns the band voxels' flat positions and
-    pixels: none (``band_mode`` 0), those whose pixel has a label (1), or all (2).
+    """TSDF update of the blocks at ``slots`` (block coordinates ``coords[slot]``, blocks of
+    2^shift voxels per side, camera-to-world ``pose`` float64); returns the band voxels' flat
+    positions and pixels: none (``band_mode`` 0), those whose pixel has a label (1), or all (2).
 
-    ``camera`` = (fx, fy, cx + 1.5, cy + 1.5, W + 1.5, H + 1.5) and ``limits`` = (truncation,
-    1 / truncation, 1 / (truncation - voxel), max weight, 1e-6, 1e-20), all float32; images
-    are padded to ``width`` = W + 2 columns.
+    Voxel centres in camera coordinates are a block part plus an in-block part, each rotated
+    in float64 and rounded to float32, as in the torch path. ``camera`` = (fx, fy, cx + 1.5,
+    cy + 1.5, W + 1.5, H + 1.5) and ``limits`` = (truncation, 1 / truncation,
+    1 / (truncation - voxel), max weight, 1e-6, 1e-20), all float32; images are padded to
+    ``width`` = W + 2 columns.
     """
     fx, fy, cx, cy, u_max, v_max = camera[0], camera[1], camera[2], camera[3], camera[4], camera[5]
     trunc, inv_trunc, inv_span, max_weight = limits[0], limits[1], limits[2], limits[3]
     z_min, w_min = limits[4], limits[5]
     zero, one = np.float32(0.0), np.float32(1.0)
-    nv = local_cam.shape[1]
+    side = 1 << shift
+    nv = side**3
+    local_cam = np.empty((3, nv), dtype=np.float32)
+    for k in range(nv):
+        p0 = ((k >> 2 * shift) + 0.5) * voxel
+        p1 = (((k >> shift) & (side - 1)) + 0.5) * voxel
+        p2 = ((k & (side - 1)) + 0.5) * voxel
+        for a in range(3):
+            local_cam[a, k] = np.float32(p0 * pose[0, a] + p1 * pose[1, a] + p2 * pose[2, a])
     voxels = np.empty(slots.shape[0] * nv if band_mode else 0, dtype=np.int64)
     pixels = np.empty(voxels.shape[0], dtype=np.int32)
     count = 0
     for b in range(slots.shape[0]):
         slot = slots[b]
-        bx, by, bz = block_cam[0, b], block_cam[1, b], block_cam[2, b]
+        d0 = np.float64(coords[slot, 0] << shift) * voxel - pose[0, 3]
+        d1 = np.float64(coords[slot, 1] << shift) * voxel - pose[1, 3]
+        d2 = np.float64(coords[slot, 2] << shift) * voxel - pose[2, 3]
+        bx = np.float32(d0 * pose[0, 0] + d1 * pose[1, 0] + d2 * pose[2, 0])
+        by = np.float32(d0 * pose[0, 1] + d1 * pose[1, 1] + d2 * pose[2, 1])
+        bz = np.float32(d0 * pose[0, 2] + d1 * pose[1, 2] + d2 * pose[2, 2])
         for k in range(nv):
             x = bx + local_cam[0, k]
             y = by + local_cam[1, k]
             z = bz + local_cam[2, k]
             iz = one / max(z, z_min)
-            u = np.trunc(min(max(fma(fx * x, iz, cx), zero), u_max))
-            v = np.trunc(min(max(fma(fy * y, iz, cy), zero), v_max))
+            u = min(max(fma(fx * x, iz, cx), zero), u_max)  # >= 0: int() truncates as trunc
+            v = min(max(fma(fy * y, iz, cy), zero), v_max)
             pix = np.int64(u) + np.int64(v) * width
             wgt = weight[pix]
             if wgt == zero:
@@ -146,13 +212,19 @@ def usable_depth(
     rotation: np.ndarray,
     centre: np.ndarray,
 ) -> np.ndarray:
-    """Fill ``planes[0]`` / ``planes[1]`` (H+2, W+2) inside their zero border with the usable
-    depth (``depth_range[0]`` < d < ``depth_range[1]``, float32; NaN and inf are not) and its
-    weight (1 / d^2, or 1); returns the world points (3, M) of the usable samples of
-    ``depth[::stride, ::stride]``, whose camera rays (z = 1) are ``rays`` (3, samples)."""
+    """Zero the one-pixel border of every plane (P, H+2, W+2) and fill ``planes[0]`` /
+    ``planes[1]`` inside it with the usable depth (``depth_range[0]`` < d < ``depth_range[1]``,
+    float32; NaN and inf are not) and its weight (1 / d^2, or 1); returns the world points
+    (3, M) of the usable samples of ``depth[::stride, ::stride]``, whose camera rays (z = 1)
+    are ``rays`` (3, samples)."""
     h, w = depth.shape
     low, high = depth_range[0], depth_range[1]
     zero, one = np.float32(0.0), np.float32(1.0)
+    for p in range(planes.shape[0]):
+        planes[p, 0, :] = zero
+        planes[p, h + 1, :] = zero
+        planes[p, :, 0] = zero
+        planes[p, :, w + 1] = zero
     for i in range(h):
         for j in range(w):
             d = np.float32(depth[i, j])

@@ -25,6 +25,11 @@ from mapsam.mapping.smoothing import smooth_render
 if TYPE_CHECKING:
     from mapsam.mapping.mesh import Mesh
 
+MAX_CACHED_RAYS = 16
+_RAYS: dict[tuple, torch.Tensor] = {}
+"""Camera rays by (K, size, stride, device), shared by all maps: a 640x480 camera's take
+milliseconds to compute, as much as integrating a frame."""
+
 
 class SemanticMap:
     """Block-sparse TSDF with per-voxel class log-probabilities (Kimera-Semantics on Voxblox).
@@ -61,7 +66,6 @@ class SemanticMap:
         self.grid = BlockGrid(cfg.block_resolution, fields, self.device, initial_blocks)
         self.counters: Counter[str] = Counter()
         """frames integrated / skipped (non-finite pose, no usable depth)."""
-        self._rays: dict[tuple, torch.Tensor] = {}
         self._render_cache: RenderCache | None = None
 
     # -- integration --------------------------------------------------------------------
@@ -111,21 +115,21 @@ class SemanticMap:
         return self.grid.count
 
     def _camera_rays(self, K: np.ndarray, size: Size) -> torch.Tensor:
-        """(H*W, 3) rays with z = 1, cached per camera."""
-        key = (K.tobytes(), size)
-        if key not in self._rays:
-            if len(self._rays) > 8:
-                self._rays.clear()
-            self._rays[key] = camera_rays(K, size, self.device)
-        return self._rays[key]
+        """(H*W, 3) rays with z = 1, cached per camera (for all maps: they are read only)."""
+        key = (K.tobytes(), size, 0, str(self.device))
+        if key not in _RAYS:
+            if len(_RAYS) >= MAX_CACHED_RAYS:
+                _RAYS.clear()
+            _RAYS[key] = camera_rays(K, size, self.device)
+        return _RAYS[key]
 
     def _touch_rays(self, K: np.ndarray, size: Size, stride: int) -> torch.Tensor:
         """(3, N) rays of every ``stride``-th pixel (rows and columns), cached per camera."""
-        key = (K.tobytes(), size, stride)
-        if key not in self._rays:
+        key = (K.tobytes(), size, stride, str(self.device))
+        if key not in _RAYS:
             rays = self._camera_rays(K, size).view(size[1], size[0], 3)[::stride, ::stride]
-            self._rays[key] = rays.reshape(-1, 3).T.contiguous()
-        return self._rays[key]
+            _RAYS[key] = rays.reshape(-1, 3).T.contiguous()
+        return _RAYS[key]
 
     # -- rendering ----------------------------------------------------------------------
     @one_thread

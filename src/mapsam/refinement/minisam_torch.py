@@ -37,8 +37,10 @@ from mapsam.refinement.segmenter import (
 from mapsam.refinement.tinyvit import EMBED_STRIDE, TinyViTEncoder
 
 MIN_SIZE, MAX_SIZE = 256, 2048
-TORCH_BATCH = 16
-"""Prompts per decoder call: bounds the per-prompt activations (about 1 MB each at 512)."""
+TORCH_BATCH = 8
+"""Prompts per decoder call. On the 2-core CPU, at 512, batches of 8 took 11-12 ms a prompt,
+of 4 11-13, of 16 14-15: a batch's activations (about 4 MB a prompt) are fresh memory on
+every call, and larger ones cost more per byte to touch."""
 
 
 def check_encoder_size(size: int) -> int:

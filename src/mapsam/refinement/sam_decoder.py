@@ -69,6 +69,48 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, out) -> torch.Ten
     return F.linear(y.reshape(max(b, k.shape[0]), -1, y.shape[-1]), *out)
 
 
+def _tokens_to_image(proj, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor):
+    """Tokens (B, T, 256) attend to per-prompt image tokens (B, L, 256), with the image side
+    never projected (L is 1024-4096, T about 7): a key projection Wk x + bk enters a query's
+    scores as (q Wk) x (bk shifts all of a query's scores alike, which softmax ignores), and
+    the value projection commutes with the softmax average: P (Wv x + bv) = Wv (P x) + bv."""
+    (wq, bq), (wk, _), (wv, bv), out = (proj[n] for n in ("q_proj", "k_proj", "v_proj", "out_proj"))
+    b, t, _ = tokens.shape
+    head = wk.shape[0] // HEADS
+    q = F.linear(tokens, wq, bq).view(b, t, HEADS, head) * head**-0.5
+    g = torch.einsum("bthd,hdc->bhtc", q, wk.view(HEADS, head, -1)).reshape(b, HEADS * t, -1)
+    p = torch.softmax(g @ image_k.transpose(1, 2), dim=-1)
+    mean = (p @ image_v).view(b, HEADS, t, -1)  # softmax-weighted image tokens per head
+    y = torch.einsum("bhtc,hdc->bthd", mean, wv.view(HEADS, head, -1)) + bv.view(HEADS, head)
+    return F.linear(y.reshape(b, t, -1), *out)
+
+
+def _image_to_tokens(
+    proj, image: torch.Tensor | None, tokens_k: torch.Tensor, tokens_v: torch.Tensor, q0=None
+):
+    """Image tokens (B, L, 256), or their shared projected queries ``q0`` (1, L, 128), attend
+    to the tokens (B, T, 256); the image side is projected neither in nor out: scores are
+    x (Wq^T k) + bq k, and the output projection is applied to the T values first."""
+    (wq, bq), (wk, bk), (wv, bv), (wo, bo) = (
+        proj[n] for n in ("q_proj", "k_proj", "v_proj", "out_proj")
+    )
+    b, t, _ = tokens_k.shape
+    head = wk.shape[0] // HEADS
+    k = F.linear(tokens_k, wk, bk).view(b, t, HEADS, head) * head**-0.5
+    v = F.linear(tokens_v, wv, bv).view(b, t, HEADS, head)
+    # scores as (B, heads, T, L): a softmax over T is then one over rows, which torch does
+    # ten times faster than one over a last dimension of 7
+    if q0 is not None:
+        scores = torch.einsum("lhd,bthd->bhtl", q0[0].view(-1, HEADS, head), k)
+    else:
+        a = torch.einsum("hdc,bthd->bhtc", wq.view(HEADS, head, -1), k).reshape(b, HEADS * t, -1)
+        bias = torch.einsum("hd,bthd->bht", bq.view(HEADS, head), k).reshape(b, HEADS * t, 1)
+        scores = torch.baddbmm(bias, a, image.transpose(1, 2)).view(b, HEADS, t, -1)
+    p = torch.softmax(scores, dim=-2).reshape(b, HEADS * t, -1)
+    values_out = torch.einsum("bthd,chd->bhtc", v, wo.view(-1, HEADS, head))
+    return torch.baddbmm(bo, p.transpose(1, 2), values_out.reshape(b, HEADS * t, -1))
+
+
 def _subpixel_linear(weight: torch.Tensor, bias: torch.Tensor):
     """A 2x2 stride-2 transposed convolution as a linear map from a pixel to its 4 sub-pixels.
 
@@ -187,6 +229,9 @@ class SamDecoder:
                 p[f"{name}.out_proj"],
             )
 
+        def proj(name):
+            return {n: p[f"{name}.{n}"] for n in ("q_proj", "k_proj", "v_proj", "out_proj")}
+
         def norm(x, name):
             return F.layer_norm(x, x.shape[-1:], *p[name], TOKEN_EPS)
 
@@ -196,14 +241,22 @@ class SamDecoder:
         else:
             q = queries + query_pe
             queries = norm(queries + attn("self_attn", q, q, queries), "norm1")
-        image_keys = None if first else keys + ctx.pos
-        t2i = attn(
-            "cross_attn_token_to_image", queries + query_pe, image_keys, None if first else keys
-        )
+        name = "cross_attn_token_to_image"
+        if first:  # image keys and values shared by all prompts, projected once
+            t2i = attn(name, queries + query_pe, None, None)
+        else:
+            image_keys = keys + ctx.pos
+            t2i = _tokens_to_image(proj(name), queries + query_pe, image_keys, keys)
         queries = norm(queries + t2i, "norm2")
         mlp = F.linear(F.relu(F.linear(queries, *p["lin1"])), *p["lin2"])
         queries = norm(queries + mlp, "norm3")
-        i2t = attn("cross_attn_image_to_token", image_keys, queries + query_pe, queries)
+        i2t = _image_to_tokens(
+            proj("cross_attn_image_to_token"),
+            None if first else image_keys,
+            queries + query_pe,
+            queries,
+            ctx.queries0 if first else None,
+        )
         return queries, norm(keys + i2t, "norm4")
 
     @torch.inference_mode()
@@ -228,13 +281,7 @@ class SamDecoder:
         queries, keys = tokens, ctx.src
         for i in range(len(self.layers)):
             queries, keys = self._layer(i, ctx, queries, keys, tokens)
-        f = self.final
-        out = _attend(
-            F.linear(queries + tokens, *f["q_proj"]),
-            F.linear(keys + ctx.pos, *f["k_proj"]),
-            F.linear(keys, *f["v_proj"]),
-            f["out_proj"],
-        )
+        out = _tokens_to_image(self.final, queries + tokens, keys + ctx.pos, keys)
         queries = F.layer_norm(queries + out, (256,), *self.final_norm, TOKEN_EPS)
 
         scores = _mlp(self.iou_head, queries[:, 0])
