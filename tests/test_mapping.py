@@ -14,6 +14,7 @@ from mapsam.errors import InputError
 from mapsam.mapping import MapConfig, SemanticMap
 from mapsam.mapping.analytic_scene import furnished_room, look_at, orbit_poses, pinhole
 from mapsam.mapping.bench import box_surface_points
+from mapsam.mapping.blocks import BlockGrid, Field
 from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.frame_input import prepare_frame
 from mapsam.mapping.semantics import RENORM_AT
@@ -428,3 +429,21 @@ def test_storage_reserved_up_front_gives_the_same_map():
         assert torch.equal(tensor[:n], reserved.grid.data[name][:n]), name
     with pytest.raises(InputError, match="initial_blocks"):
         SemanticMap(initial_blocks=0)
+
+
+def test_compiled_block_allocation_gives_the_torch_slots():
+    """New blocks take slots in ascending cell order either way, also when storage is full."""
+    fields = {"tsdf": Field((), torch.float32)}
+    grids = [BlockGrid(8, fields, torch.device("cpu"), capacity=1) for _ in range(2)]
+    for g in grids:
+        g.ensure_box([0, 0, 0], [9, 9, 9])
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        cells = rng.permutation(np.unique(rng.integers(0, grids[0].index.numel(), 60)))
+        a = grids[0].slots_of_cells(torch.from_numpy(cells), allocate=True)
+        b = grids[1].allocate_cells(cells)
+        assert torch.equal(a, torch.from_numpy(b))
+    assert grids[0].count == grids[1].count > 60 and grids[1].capacity >= grids[1].count
+    n = grids[0].count
+    assert torch.equal(grids[0].coords[:n], grids[1].coords[:n])
+    assert torch.equal(grids[0].index, grids[1].index)

@@ -165,11 +165,15 @@ def _open3d(cfg: MapConfig, frames: list[Frame], renders: list[Frame], size: Siz
         vbg.integrate(coords, depth, K, ext, 1.0, cfg.max_depth, mult)
     integrate_s = time.perf_counter() - start
     hashmap = vbg.hashmap()
-    keys = hashmap.key_tensor()[hashmap.active_buf_indices().to(o3c.int64)]
+    blocks = int(hashmap.size())
     times, errors = [], []
     for f in renders:
         K = o3c.Tensor(f.K_color, o3c.float64)
         ext = o3c.Tensor(np.linalg.inv(f.pose), o3c.float64)
+        # the blocks in the camera's frustum, as Open3D's examples pass them (all of the map's
+        # blocks, those behind the camera included, made its ray cast crash now and then)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(f.depth, np.float32)))
+        keys = vbg.compute_unique_block_coordinates(depth, K, ext, 1.0, cfg.max_depth, mult)
         start = time.perf_counter()
         out = vbg.ray_cast(
             keys, K, ext, size[0], size[1], ["depth"], 1.0, cfg.min_depth, cfg.max_depth,
@@ -185,7 +189,7 @@ def _open3d(cfg: MapConfig, frames: list[Frame], renders: list[Frame], size: Siz
         "integrate_fps": len(frames) / integrate_s,
         "render_fps": len(steady) / sum(steady),
         "depth_median_error_voxels": float(np.median(err)),
-        "blocks": int(keys.shape[0]),
+        "blocks": blocks,
     }
 
 
