@@ -117,19 +117,21 @@ class SemanticMap:
     def _camera_rays(self, K: np.ndarray, size: Size) -> torch.Tensor:
         """(H*W, 3) rays with z = 1, cached per camera (for all maps: they are read only)."""
         key = (K.tobytes(), size, 0, str(self.device))
-        if key not in _RAYS:
+        rays = _RAYS.get(key)  # one lookup: another thread's map may clear the cache
+        if rays is None:
             if len(_RAYS) >= MAX_CACHED_RAYS:
                 _RAYS.clear()
-            _RAYS[key] = camera_rays(K, size, self.device)
-        return _RAYS[key]
+            rays = _RAYS[key] = camera_rays(K, size, self.device)
+        return rays
 
     def _touch_rays(self, K: np.ndarray, size: Size, stride: int) -> torch.Tensor:
         """(3, N) rays of every ``stride``-th pixel (rows and columns), cached per camera."""
         key = (K.tobytes(), size, stride, str(self.device))
-        if key not in _RAYS:
-            rays = self._camera_rays(K, size).view(size[1], size[0], 3)[::stride, ::stride]
-            _RAYS[key] = rays.reshape(-1, 3).T.contiguous()
-        return _RAYS[key]
+        rays = _RAYS.get(key)
+        if rays is None:
+            every = self._camera_rays(K, size).view(size[1], size[0], 3)[::stride, ::stride]
+            rays = _RAYS[key] = every.reshape(-1, 3).T.contiguous()
+        return rays
 
     # -- rendering ----------------------------------------------------------------------
     @one_thread
