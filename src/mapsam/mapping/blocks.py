@@ -6,7 +6,9 @@ index is a dense int64 grid over the blocks' bounding box holding each block's s
 allocated): one cell per block is cheap (a 10 x 10 x 3 m room at 3 cm has ~23k cells), and a
 lookup is one gather, with no hashing, on the CPU and on CUDA alike. The index grows (with a
 margin) when a frame reaches outside it; field storage doubles, so appends are amortised (each
-growth copies the used blocks once and zeroes only the new ones).
+growth copies the used blocks once). Rows beyond the used ones stay unwritten until a block is
+allocated there and zeroed: on the CPU the first write to fresh memory costs about ten times a
+later one, so a growing map touches only the blocks it holds.
 Global voxel ``g`` (integer) covers ``[g, g + 1) * voxel_size`` in world coordinates.
 """
 
@@ -33,10 +35,9 @@ the outermost layer is never allocated, so rays clipped to the inner box need no
 
 
 def _grown(tensor: torch.Tensor, capacity: int, used: int) -> torch.Tensor:
-    """``tensor`` with ``capacity`` rows: its first ``used`` rows copied, the rest zero."""
+    """``tensor`` with ``capacity`` rows: its first ``used`` rows copied, the rest unwritten."""
     out = tensor.new_empty((capacity, *tensor.shape[1:]))
     out[:used].copy_(tensor[:used])
-    out[used:].zero_()
     return out
 
 
@@ -186,7 +187,7 @@ class BlockGrid:
             ids = torch.arange(first, first + fresh.numel(), device=self.device)
             self.index[fresh] = ids
             self.coords[first : first + fresh.numel()] = self._blocks_of_cells(fresh)
-            self.count += fresh.numel()
+            self._allocated(first + fresh.numel())
             slots = self.index[cells]
         return slots
 
@@ -199,9 +200,16 @@ class BlockGrid:
                 self.origin.numpy(), self.dims.numpy(),
             )  # fmt: skip
             if added >= 0:
-                self.count += added
+                self._allocated(self.count + added)
                 return slots
             self._reserve(self.count - added)
+
+    def _allocated(self, count: int) -> None:
+        """Blocks up to ``count`` now hold the cells given them: zero their voxels."""
+        if count > self.count:
+            for tensor in self.data.values():
+                tensor[self.count : count].zero_()
+            self.count = count
 
     def _blocks_of_cells(self, cells: torch.Tensor) -> torch.Tensor:
         sx, sy = self._dims_list[1] * self._dims_list[2], self._dims_list[2]
