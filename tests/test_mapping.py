@@ -447,3 +447,18 @@ def test_compiled_block_allocation_gives_the_torch_slots():
     n = grids[0].count
     assert torch.equal(grids[0].coords[:n], grids[1].coords[:n])
     assert torch.equal(grids[0].index, grids[1].index)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_blocks_are_zeroed_when_allocated(compiled):
+    """Storage beyond the used blocks is left unwritten when it grows; allocation zeroes it."""
+    grid = BlockGrid(8, {"tsdf": Field((), torch.float32)}, torch.device("cpu"), capacity=4)
+    grid.ensure_box([0, 0, 0], [3, 3, 3])
+    cells = np.array([5, 9, 2])
+    grid.data["tsdf"].fill_(7.0)  # what reused memory may hold
+    if compiled:
+        grid.allocate_cells(cells)
+    else:
+        grid.slots_of_cells(torch.from_numpy(cells), allocate=True)
+    assert grid.count == 3 and (grid.data["tsdf"][:3] == 0).all()
+    assert (grid.data["tsdf"][3:] == 7).all()  # not yet allocated: untouched
