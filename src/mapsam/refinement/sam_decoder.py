@@ -3,7 +3,9 @@
 The ONNX decoder is traced for a 64x64 embedding and one prompt per call. Here the same
 network, with the weights read from the shipped file, runs on the grid an encoder of any size
 gives, on a batch of prompts, and does once per image what does not depend on the prompt (the
-image tokens' projections in the first attention layer). Masks come back at the image's own
+image tokens' projections in the first attention layer). Later attentions never project the
+thousands of image tokens: each projection is folded into the few prompt tokens' side
+(:func:`_tokens_to_image`, :func:`_image_to_tokens`). Masks come back at the image's own
 size through one separable linear map equal to SAM's two bilinear resizes (low-res mask ->
 encoder input -> crop -> image), and only the part of the low-res mask that the crop keeps is
 upscaled: the upscaling is per pixel, so nothing outside it changes any kept pixel.
@@ -62,11 +64,9 @@ def _attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, out) -> torch.Ten
     b, t = q.shape[:2]
     if k.shape[0] == 1 and b > 1:
         q = q.reshape(1, b * t, -1)
-    elif q.shape[0] == 1 and k.shape[0] > 1:
-        q = q.expand(k.shape[0], -1, -1)
     y = F.scaled_dot_product_attention(_heads(q), _heads(k), _heads(v))
     y = y.transpose(1, 2).reshape(q.shape[0], q.shape[1], -1)
-    return F.linear(y.reshape(max(b, k.shape[0]), -1, y.shape[-1]), *out)
+    return F.linear(y.reshape(b, t, y.shape[-1]), *out)
 
 
 def _tokens_to_image(proj, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor):
@@ -223,7 +223,7 @@ class SamDecoder:
 
         def attn(name, q, k, v):  # None: the image side of the first block, done in prepare()
             return _attend(
-                F.linear(q, *p[f"{name}.q_proj"]) if q is not None else ctx.queries0,
+                F.linear(q, *p[f"{name}.q_proj"]),
                 F.linear(k, *p[f"{name}.k_proj"]) if k is not None else ctx.keys0,
                 F.linear(v, *p[f"{name}.v_proj"]) if v is not None else ctx.values0,
                 p[f"{name}.out_proj"],
