@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -462,3 +463,21 @@ def test_blocks_are_zeroed_when_allocated(compiled):
         grid.slots_of_cells(torch.from_numpy(cells), allocate=True)
     assert grid.count == 3 and (grid.data["tsdf"][:3] == 0).all()
     assert (grid.data["tsdf"][3:] == 7).all()  # not yet allocated: untouched
+
+
+def test_more_threads_give_the_same_map_and_renders():
+    room = furnished_room()
+    frames = room.frames(orbit_poses(room, 3), pinhole(SIZE), SIZE)
+    maps = [SemanticMap(threads=t) for t in (1, min(2, numba.config.NUMBA_NUM_THREADS))]
+    for m in maps:
+        for f in frames:
+            m.integrate(f.depth, f.K_depth, f.pose, labels=f.gt)
+    a, b = (m.grid for m in maps)
+    assert a.count == b.count > 0
+    for name in a.data:
+        assert torch.equal(a.data[name][: a.count], b.data[name][: b.count]), name
+    ra, rb = (m.render(frames[1].K_color, frames[1].pose, SIZE) for m in maps)
+    assert ra.hit.mean() > 0.5
+    assert np.array_equal(ra.depth, rb.depth) and np.array_equal(ra.label, rb.label)
+    with pytest.raises(InputError, match="threads"):
+        SemanticMap(threads=0)

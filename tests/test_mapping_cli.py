@@ -111,7 +111,10 @@ def test_bench_reports_rates_and_accuracy():
     for key in ("geometry_integrate_fps", "semantic_integrate_fps", "render_fps"):
         assert run[key] > 0 and run[f"torch_ops_{key}"] > 0
         assert run[f"compiled_vs_torch_ops_{key[:-4]}"] > 0
-    assert run["geometry_integrate_reserved_fps"] > 0 and run["semantic_integrate_reserved_fps"] > 0
+    for kind in ("geometry", "semantic"):
+        for variant in ("reserved", "all_cores"):
+            assert run[f"{kind}_integrate_{variant}_fps"] > 0
+    assert run["render_all_cores_fps"] > 0
     assert run["depth_median_error_voxels"] < 0.25
     room = result["memory_10x10x3_room"]
     assert 0 < room["used_gib"] <= room["dense_gib"]

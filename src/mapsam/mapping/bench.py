@@ -8,6 +8,8 @@ range), then ray cast at the same poses; on the CPU mapsam runs its compiled loo
 ``--torch-ops`` times the torch operations (the path CUDA runs) beside them. Everything runs
 in one process one after the other, and each rate is the best of a few alternating rounds, so
 the ratios hold on a shared machine; absolute rates on a busy machine are lower bounds.
+mapsam integrates on one thread (its pipeline leaves the other cores to the network) and, as
+``*_all_cores``, with its voxel loop on all cores, as Open3D runs.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import resource
 import time
 from typing import Any
 
+import numba
 import numpy as np
 import torch
 
@@ -95,9 +98,10 @@ def _time_integrate(
     labels: bool,
     compiled: bool | None = None,
     blocks: int = INITIAL_BLOCKS,
+    threads: int = 1,
 ) -> tuple:
     """The map and the seconds its integration took; ``blocks``: storage allocated before."""
-    m = SemanticMap(cfg, device, compiled, blocks)
+    m = SemanticMap(cfg, device, compiled, blocks, threads)
     _sync(device)
     start = time.perf_counter()
     for f in frames:
@@ -247,7 +251,13 @@ def _bench_one(
         _, geo_reserved_s = _time_integrate(geo_cfg, frames, device, False, blocks=OPEN3D_BLOCKS)
         _, sem_reserved_s = _time_integrate(cfg, frames, device, True, blocks=m.grid.count)
         quality = _render_quality(m, renders, size)
+        cores = numba.config.NUMBA_NUM_THREADS  # Open3D uses them all
+        _, geo_cores_s = _time_integrate(geo_cfg, frames, device, False, threads=cores)
+        m_cores, sem_cores_s = _time_integrate(cfg, frames, device, True, threads=cores)
         rates = {
+            "geometry_integrate_all_cores_fps": len(frames) / geo_cores_s,
+            "semantic_integrate_all_cores_fps": len(frames) / sem_cores_s,
+            "render_all_cores_fps": _render_quality(m_cores, renders, size)["render_fps"],
             "geometry_integrate_fps": len(frames) / geo_s,
             "semantic_integrate_fps": len(frames) / sem_s,
             "geometry_integrate_reserved_fps": len(frames) / geo_reserved_s,
@@ -273,11 +283,20 @@ def _bench_one(
     run_["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if have_open3d:
         run_["open3d"] = o3
-        for key in ("geometry_integrate", "geometry_integrate_reserved"):
+        for key in (
+            "geometry_integrate",
+            "geometry_integrate_reserved",
+            "geometry_integrate_all_cores",
+        ):
             run_[f"{key}_vs_open3d"] = best[f"{key}_fps"] / best["open3d_integrate_fps"]
-        for key in ("semantic_integrate", "semantic_integrate_reserved"):
+        for key in (
+            "semantic_integrate",
+            "semantic_integrate_reserved",
+            "semantic_integrate_all_cores",
+        ):
             run_[f"{key}_vs_open3d_geometry"] = best[f"{key}_fps"] / best["open3d_integrate_fps"]
-        run_["render_vs_open3d_depth_only"] = best["render_fps"] / best["open3d_render_fps"]
+        for key in ("render", "render_all_cores"):
+            run_[f"{key}_vs_open3d_depth_only"] = best[f"{key}_fps"] / best["open3d_render_fps"]
     if torch_ops:
         for key in ("geometry_integrate_fps", "semantic_integrate_fps", "render_fps"):
             run_[f"compiled_vs_torch_ops_{key[:-4]}"] = best[key] / best[f"torch_ops_{key}"]
@@ -291,6 +310,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     results: dict[str, Any] = {
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
+        "all_cores_map_threads": numba.config.NUMBA_NUM_THREADS,
         "frames": args.frames,
         "runs": [],
     }

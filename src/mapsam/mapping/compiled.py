@@ -12,6 +12,9 @@ inf), as torch does. numba's cache follows each loop's own file only: after chan
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numba
 import torch
 from llvmlite import ir
@@ -19,7 +22,31 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from mapsam.errors import InputError
+
 jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+parallel_jit = numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+"""For loops whose ``numba.prange`` runs on :func:`compiled_threads` threads (1 by default)."""
+
+
+@contextlib.contextmanager
+def compiled_threads(threads: int) -> Iterator[None]:
+    """Parallel loops started by the calling thread use ``threads`` threads inside (numba's
+    count is per calling thread; restored on exit)."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
+def check_threads(threads: int) -> int:
+    """``threads`` if the compiled loops can use that many (1 to the CPU's cores)."""
+    most = numba.config.NUMBA_NUM_THREADS
+    if not 1 <= threads <= most:
+        raise InputError(f"threads {threads}: must be 1 to {most} (the CPU's cores)")
+    return threads
 
 
 @intrinsic

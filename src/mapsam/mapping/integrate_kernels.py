@@ -10,9 +10,10 @@ which suits a GPU's few large launches.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from mapsam.mapping.compiled import float_to_half, fma, half_to_float, jit
+from mapsam.mapping.compiled import float_to_half, fma, half_to_float, jit, parallel_jit
 
 
 @jit
@@ -119,7 +120,7 @@ def allocate_slots(
     return slots, added
 
 
-@jit
+@parallel_jit
 def update_voxels(
     coords: np.ndarray,
     slots: np.ndarray,
@@ -145,7 +146,8 @@ def update_voxels(
     in float64 and rounded to float32, as in the torch path. ``camera`` = (fx, fy, cx + 1.5,
     cy + 1.5, W + 1.5, H + 1.5) and ``limits`` = (truncation, 1 / truncation,
     1 / (truncation - voxel), max weight, 1e-6, 1e-20), all float32; images are padded to
-    ``width`` = W + 2 columns.
+    ``width`` = W + 2 columns. Blocks are independent, so they may run on several threads;
+    each writes its band voxels into its own stretch, gathered in block order at the end.
     """
     fx, fy, cx, cy, u_max, v_max = camera[0], camera[1], camera[2], camera[3], camera[4], camera[5]
     trunc, inv_trunc, inv_span, max_weight = limits[0], limits[1], limits[2], limits[3]
@@ -162,9 +164,11 @@ def update_voxels(
             local_cam[a, k] = np.float32(p0 * pose[0, a] + p1 * pose[1, a] + p2 * pose[2, a])
     voxels = np.empty(slots.shape[0] * nv if band_mode else 0, dtype=np.int64)
     pixels = np.empty(voxels.shape[0], dtype=np.int32)
-    count = 0
-    for b in range(slots.shape[0]):
+    found = np.zeros(slots.shape[0], dtype=np.int64)
+    for b in numba.prange(slots.shape[0]):
         slot = slots[b]
+        start = b * nv if band_mode else 0
+        count = start
         d0 = np.float64(coords[slot, 0] << shift) * voxel - pose[0, 3]
         d1 = np.float64(coords[slot, 1] << shift) * voxel - pose[1, 3]
         d2 = np.float64(coords[slot, 2] << shift) * voxel - pose[2, 3]
@@ -198,7 +202,14 @@ def update_voxels(
                 voxels[count] = slot * nv + k
                 pixels[count] = pix
                 count += 1
-    return voxels[:count], pixels[:count]
+        found[b] = count - start
+    total = 0
+    for b in range(found.shape[0]):  # in place: block b's stretch starts at or after total
+        for i in range(found[b]):
+            voxels[total + i] = voxels[b * nv + i]
+            pixels[total + i] = pixels[b * nv + i]
+        total += found[b]
+    return voxels[:total], pixels[:total]
 
 
 @jit

@@ -11,9 +11,10 @@ the torch path.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from mapsam.mapping.compiled import fma, jit
+from mapsam.mapping.compiled import fma, jit, parallel_jit
 
 
 @jit
@@ -29,7 +30,7 @@ def _voxel(ix: np.int64, iy: np.int64, iz: np.int64, grid: np.ndarray, index: np
     return np.int64(index[cell]) * (res * res * res) + lin
 
 
-@jit
+@parallel_jit
 def march_rays(
     origin: np.ndarray,
     dirs: np.ndarray,
@@ -49,7 +50,8 @@ def march_rays(
     of depth; ``skip`` maps cells to slot + 1 of a surface block or minus the blocks to the
     nearest one; ``tsdf`` is flat with NaN for unobserved voxels and block 0;
     ``constants`` = (truncation in voxels, TSDF assumed where unobserved, the nudge past an
-    empty cube, the least slope a Newton step trusts).
+    empty cube, the least slope a Newton step trusts). Rays are independent, so they may run
+    on several threads.
     """
     shift = grid[0]
     res = np.float32(np.int64(1) << shift)
@@ -60,11 +62,9 @@ def march_rays(
     n = dirs.shape[1]
     depth = np.zeros(n, dtype=np.float32)
     where = np.zeros(n, dtype=np.int64)
-    hits = np.empty(n, dtype=np.int64)
-    count = 0
-    v = np.empty(8, dtype=np.float32)  # the trilinear corners
+    hit = np.zeros(n, dtype=np.bool_)
     ox, oy, oz = origin[0], origin[1], origin[2]
-    for r in range(n):
+    for r in numba.prange(n):
         t, end = t_start[r], t_end[r]
         if not t < end:
             continue
@@ -108,12 +108,18 @@ def march_rays(
         fx, fy, fz = np.floor(qx), np.floor(qy), np.floor(qz)
         ix, iy, iz = np.int64(fx), np.int64(fy), np.int64(fz)
         fx, fy, fz = qx - fx, qy - fy, qz - fz
-        for c in range(8):
-            v[c] = tsdf[_voxel(ix + (c >> 2 & 1), iy + (c >> 1 & 1), iz + (c & 1), grid, index)]
-        # v[(x, y, z)] = v[4x + 2y + z]; differences along x, then y, then z
-        d00, d01, d10, d11 = v[4] - v[0], v[5] - v[1], v[6] - v[2], v[7] - v[3]
-        a00, a01 = fma(d00, fx, v[0]), fma(d01, fx, v[1])
-        a10, a11 = fma(d10, fx, v[2]), fma(d11, fx, v[3])
+        # the trilinear corners vXYZ; differences along x, then y, then z
+        v000 = tsdf[_voxel(ix, iy, iz, grid, index)]
+        v001 = tsdf[_voxel(ix, iy, iz + 1, grid, index)]
+        v010 = tsdf[_voxel(ix, iy + 1, iz, grid, index)]
+        v011 = tsdf[_voxel(ix, iy + 1, iz + 1, grid, index)]
+        v100 = tsdf[_voxel(ix + 1, iy, iz, grid, index)]
+        v101 = tsdf[_voxel(ix + 1, iy, iz + 1, grid, index)]
+        v110 = tsdf[_voxel(ix + 1, iy + 1, iz, grid, index)]
+        v111 = tsdf[_voxel(ix + 1, iy + 1, iz + 1, grid, index)]
+        d00, d01, d10, d11 = v100 - v000, v101 - v001, v110 - v010, v111 - v011
+        a00, a01 = fma(d00, fx, v000), fma(d01, fx, v001)
+        a10, a11 = fma(d10, fx, v010), fma(d11, fx, v011)
         ty0, ty1 = a10 - a00, a11 - a01
         ay0, ay1 = fma(ty0, fy, a00), fma(ty1, fy, a01)
         gz = ay1 - ay0
@@ -128,6 +134,5 @@ def march_rays(
         depth[r] = t
         sx, sy, sz = np.floor(fma(dx, t, ox)), np.floor(fma(dy, t, oy)), np.floor(fma(dz, t, oz))
         where[r] = _voxel(np.int64(sx), np.int64(sy), np.int64(sz), grid, index)
-        hits[count] = r
-        count += 1
-    return depth, where, hits[:count]
+        hit[r] = True
+    return depth, where, np.nonzero(hit)[0]

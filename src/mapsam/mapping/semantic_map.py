@@ -14,7 +14,7 @@ from mapsam.camera import Size, check_intrinsics, check_pose, is_finite_pose
 from mapsam.device import one_thread
 from mapsam.errors import InputError
 from mapsam.mapping.blocks import INITIAL_BLOCKS, BlockGrid, Field
-from mapsam.mapping.compiled import use_compiled
+from mapsam.mapping.compiled import check_threads, compiled_threads, use_compiled
 from mapsam.mapping.config import MapConfig, check_sigma
 from mapsam.mapping.frame_input import TOUCH_ROWS, ArrayLike, prepare_frame
 from mapsam.mapping.integrate import integrate_frame, touched_slots
@@ -45,12 +45,16 @@ class SemanticMap:
         device: str | torch.device = "cpu",
         compiled: bool | None = None,
         initial_blocks: int = INITIAL_BLOCKS,
+        threads: int = 1,
     ) -> None:
         """``initial_blocks``: storage allocated and zeroed now (it doubles when full). A caller
         that knows how many blocks a scene needs (Open3D asks it as ``block_count``) keeps the
-        growth, and the first touch of fresh memory, out of integration."""
+        growth, and the first touch of fresh memory, out of integration. ``threads``: CPU
+        threads of the compiled voxel and ray loops (the same map and renders for any count);
+        1 leaves the other cores to the network, as in mapsam's pipeline."""
         if initial_blocks < 1:
             raise InputError(f"initial_blocks {initial_blocks}: must be at least 1")
+        self.threads = check_threads(threads)
         self.config = (config or MapConfig()).validate()
         self.device = torch.device(device)
         self.compiled = use_compiled(compiled, self.device)
@@ -101,7 +105,8 @@ class SemanticMap:
         if frame is None:
             self.counters["skipped_empty"] += 1
             return False
-        integrate_frame(self.grid, self.config, self.model, frame, K, pose, self.compiled)
+        with compiled_threads(self.threads):
+            integrate_frame(self.grid, self.config, self.model, frame, K, pose, self.compiled)
         self.counters["integrated"] += 1
         return True
 
@@ -168,19 +173,20 @@ class SemanticMap:
         else:
             if self._render_cache is None or self._render_cache.version != self.grid.version:
                 self._render_cache = RenderCache(self.grid, self.config)
-            result = raycast(
-                self.grid,
-                self.config,
-                self.model,
-                self._render_cache,
-                K,
-                pose,
-                (w, h),
-                rays,
-                want_probs,
-                max_depth,
-                self.compiled,
-            )
+            with compiled_threads(self.threads):
+                result = raycast(
+                    self.grid,
+                    self.config,
+                    self.model,
+                    self._render_cache,
+                    K,
+                    pose,
+                    (w, h),
+                    rays,
+                    want_probs,
+                    max_depth,
+                    self.compiled,
+                )
         if smooth:
             result = smooth_render(result, smoothing_sigma)
         return result if with_probs else replace(result, probs=None)
