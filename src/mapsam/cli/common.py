@@ -32,11 +32,17 @@ def add_every_argument(parser: argparse.ArgumentParser, what: str) -> None:
 
 
 def add_map_stage_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
-    """What ``mapsam map`` and ``render`` share: which frames, the torch device, the scene
-    flags and ``--json``."""
+    """What ``mapsam map`` and ``render`` share: which frames, the torch device, the map
+    loops' threads, the scene flags and ``--json``."""
     add_every_argument(parser, verb)
     parser.add_argument(
         "--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="CPU threads of the compiled map loops (default: 1; the same map for any count)",
     )
     parser.add_argument(
         "--json", action="store_true", help="print the run record as one JSON object"

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = from_args(MapConfig, args).validate()
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
-    smap = SemanticMap(cfg, pick_device(args.device))
+    smap = SemanticMap(cfg, pick_device(args.device), threads=args.threads)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
     warning = check_scene_depth(scene, sel.frames)
     if warning:
@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         "seconds": seconds,
         "frames_per_second": len(sel.frames) / seconds if seconds else None,
         "device": str(smap.device),
+        "threads": smap.threads,
         "memory": smap.memory_stats(),
         "config": to_dict(cfg),
     }

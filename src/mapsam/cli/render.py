@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline import stages
     from mapsam.pipeline.stage_dir import Tally
 
-    smap = SemanticMap.load(args.map, pick_device(args.device))
+    smap = SemanticMap.load(args.map, pick_device(args.device), threads=args.threads)
     scene = open_scene(args.scene, args)
     out = Path(args.out)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
             "seconds": seconds,
             "frames_per_second": len(sel.frames) / seconds if seconds else None,
             "device": str(smap.device),
+            "threads": smap.threads,
         }
         write_json(out / "render.json", record)
     if args.json:

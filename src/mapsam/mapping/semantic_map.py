@@ -223,10 +223,12 @@ class SemanticMap:
         save_map(self, path)
 
     @classmethod
-    def load(cls, path: str | Path, device: str | torch.device = "cpu") -> SemanticMap:
+    def load(
+        cls, path: str | Path, device: str | torch.device = "cpu", threads: int = 1
+    ) -> SemanticMap:
         from mapsam.mapping.storage import load_map
 
-        return load_map(path, device)
+        return load_map(path, device, threads)
 
     def to_mesh(self) -> Mesh:
         """The labelled zero surface (marching cubes), NYU40 vertex colours."""

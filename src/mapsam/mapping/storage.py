@@ -90,7 +90,7 @@ def load_meta(path: str | Path) -> dict:
     return _meta(path, _read_npz(path, ("meta",)))
 
 
-def load_map(path: str | Path, device: str | torch.device = "cpu") -> SemanticMap:
+def load_map(path: str | Path, device: str | torch.device = "cpu", threads: int = 1) -> SemanticMap:
     from mapsam.mapping.semantic_map import SemanticMap
 
     path = Path(path)
@@ -98,7 +98,7 @@ def load_map(path: str | Path, device: str | torch.device = "cpu") -> SemanticMa
     if "meta" not in files or "coords" not in files:
         raise InputError(f"{path}: not a mapsam map (missing meta / coords)")
     meta = _meta(path, files)
-    smap = SemanticMap(from_args(MapConfig, meta["config"]), device)
+    smap = SemanticMap(from_args(MapConfig, meta["config"]), device, threads=threads)
     grid = smap.grid
     coords = torch.from_numpy(files["coords"]).to(device)
     data = {}
