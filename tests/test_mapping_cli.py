@@ -97,7 +97,7 @@ def test_map_reports_bad_input_without_traceback(scene_dir, tmp_path, capsys):
             "--size", "80x60"]  # fmt: skip
     assert main(args) == 2
     assert "does not match" in capsys.readouterr().err
-    args = ["map", str(scene_dir), "--out", str(tmp_path / "t.npz"), "--threads", "0"]
+    args = ["map", str(scene_dir), "--out", str(tmp_path / "t.npz"), "--map-threads", "0"]
     assert main(args) == 2
     assert "threads 0" in capsys.readouterr().err
     assert not (tmp_path / "t.npz").exists()

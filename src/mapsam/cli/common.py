@@ -39,7 +39,7 @@ def add_map_stage_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
         "--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)"
     )
     parser.add_argument(
-        "--threads",
+        "--map-threads",
         type=int,
         default=1,
         help="CPU threads of the compiled map loops (default: 1; the same map for any count)",

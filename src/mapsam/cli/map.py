@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = from_args(MapConfig, args).validate()
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
-    smap = SemanticMap(cfg, pick_device(args.device), threads=args.threads)
+    smap = SemanticMap(cfg, pick_device(args.device), threads=args.map_threads)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
     warning = check_scene_depth(scene, sel.frames)
     if warning:

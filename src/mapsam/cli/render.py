@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline import stages
     from mapsam.pipeline.stage_dir import Tally
 
-    smap = SemanticMap.load(args.map, pick_device(args.device), threads=args.threads)
+    smap = SemanticMap.load(args.map, pick_device(args.device), threads=args.map_threads)
     scene = open_scene(args.scene, args)
     out = Path(args.out)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
