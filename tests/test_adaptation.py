@@ -14,7 +14,8 @@ import torch
 from conftest import write_coloured_scene
 from mapsam.adaptation.config import AdaptConfig, ReplayConfig
 from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
-from mapsam.adaptation.sequence import METRICS_FILE, adapt_sequence, checkpoint_path
+from mapsam.adaptation.layout import RECORD_FILE, checkpoint_path
+from mapsam.adaptation.sequence import adapt_sequence
 from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.fingerprint import scene_id
@@ -97,6 +98,7 @@ def inputs(tmp_path_factory):
 
 def config(labels_run: Path, **replay) -> AdaptConfig:
     return AdaptConfig(
+        recipe="sequential-replay",
         labels="refined",
         labels_from=labels_run,
         size=SIZE,
@@ -124,7 +126,7 @@ def test_sequence_scores_before_after_and_forgetting(inputs, tmp_path):
         np.mean([st["after"] - st["before"] for st in rec["steps"]])
     )
     assert s["forgetting"] == pytest.approx(first["after"] - rec["final"]["scenes"]["target_0"])
-    saved = json.loads((tmp_path / "run" / METRICS_FILE).read_text())
+    saved = json.loads((tmp_path / "run" / RECORD_FILE).read_text())
     assert saved["final"] == rec["final"]
     for k, d in enumerate(scenes):
         assert checkpoint_path(tmp_path / "run", k, Path(d).name).is_file()
@@ -218,7 +220,7 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "target_0: 8 frames + 1 replay, val mIoU" in out and "mean val mIoU" in out
     assert (tmp_path / "run" / "adapt.png").read_bytes()[:4] == b"\x89PNG"
-    record = json.loads((tmp_path / "run" / METRICS_FILE).read_text())
+    record = json.loads((tmp_path / "run" / RECORD_FILE).read_text())
     assert record["config"]["train"]["lr"] == 1e-5, "the published fine-tuning rate by default"
     assert (
         main(
@@ -239,7 +241,7 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     assert "| a |" in table and "| b |" in table
     other = tmp_path / "other_val"  # the same run as if scored on other source rooms
     other.mkdir()
-    (other / METRICS_FILE).write_text(json.dumps({**record, "source_val": ["/elsewhere/room"]}))
+    (other / RECORD_FILE).write_text(json.dumps({**record, "source_val": ["/elsewhere/room"]}))
     report = ["adapt-report", str(tmp_path / "run"), str(other), "--out", str(tmp_path / "r2")]
     assert main(report) == 2
     err = capsys.readouterr().err
@@ -286,11 +288,11 @@ def _same_weights(a: dict, b: dict) -> bool:
 
 
 def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp_path):
-    from mapsam.adaptation.sequence import MODELS_DIR
+    from mapsam.adaptation.layout import MODELS_DIR
 
     scenes, source, labels_run, ckpt = inputs
     cfg = config(labels_run)
-    cfg.mode = "independent"
+    cfg.recipe = "thesis"
     both = adapt_sequence(scenes, ckpt, tmp_path / "both", cfg, [source], [source])
     alone = adapt_sequence(scenes[1:], ckpt, tmp_path / "alone", cfg, [source], [source])
     # The second scene's model is what training on it alone from the source gives.
@@ -317,7 +319,7 @@ def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp
 
 
 def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_path, capsys):
-    from mapsam.adaptation.sequence import MODEL_FILE
+    from mapsam.adaptation.layout import MODEL_FILE
     from mapsam.segmentation.bn_domains import bn_state
     from mapsam.segmentation.inference import Labeler
 
@@ -354,7 +356,7 @@ def test_domain_batch_norm_is_saved_reloaded_and_picked_by_scene(inputs, tmp_pat
 
 
 def test_frozen_batch_norm_keeps_the_source_statistics(inputs, tmp_path):
-    from mapsam.adaptation.sequence import MODEL_FILE
+    from mapsam.adaptation.layout import MODEL_FILE
     from mapsam.segmentation.bn_domains import bn_state
 
     scenes, source, labels_run, ckpt = inputs
@@ -368,7 +370,7 @@ def test_frozen_batch_norm_keeps_the_source_statistics(inputs, tmp_path):
 
 
 def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs, tmp_path):
-    from mapsam.adaptation.sequence import MODEL_FILE
+    from mapsam.adaptation.layout import MODEL_FILE
     from mapsam.segmentation.inference import Labeler
 
     scenes, source, labels_run, ckpt = inputs
@@ -379,7 +381,7 @@ def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs
     # Nothing the source domain uses moved: every weight and statistic is the checkpoint's.
     assert _same_weights(adapted.model.state_dict(), load_checkpoint(ckpt).model.state_dict())
     assert rec["final"]["source_val"] == rec["baseline"]["source_val"]
-    assert AdaptConfig(mode="independent", train_params="bn").merge_share() == 1, "kept whole"
+    assert AdaptConfig(recipe="bn-domain").resolved().merge == 1, "kept whole"
     stats = adapted.bn_domains["target_0"]
     own = adapted.model.state_dict()
     scale = [k for k in stats if k.endswith(".weight")]
@@ -393,9 +395,9 @@ def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs
     assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
     assert _same_weights(adapted.model.state_dict(), own)
     cfg.bn = "adapt"
-    with pytest.raises(InputError, match="needs --bn domain and no replay"):
+    with pytest.raises(InputError, match="it needs --bn domain, not --bn adapt"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run2", cfg, [source], [source])
-    with pytest.raises(InputError, match="needs --bn domain and no replay"):
+    with pytest.raises(InputError, match=r"--mix 1 \(from --recipe sequential-replay\)"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run3",
                        dataclasses.replace(config(labels_run), train_params="bn"))  # fmt: skip
 
@@ -403,18 +405,18 @@ def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs
 def test_only_independent_labelling_is_spread_over_workers(inputs):
     """Sequential scene k is labelled by the model adapted on the scenes before it: no parallel
     labelling there; independent scenes are all labelled by the source model."""
-    from mapsam.adaptation.sequence import parallel_labelling
+    from mapsam.adaptation.labelling import parallel_labelling
     from mapsam.pipeline.executor import ExecutorConfig
 
     _, _, labels_run, _ = inputs
     ray = ExecutorConfig(executor="ray")
     cfg = config(None)
     with pytest.raises(InputError, match="--mode sequential labels each scene with the model"):
-        parallel_labelling(cfg, ray)
-    assert not parallel_labelling(cfg, ExecutorConfig())
-    cfg.mode = "independent"
-    assert parallel_labelling(cfg, ray)
-    assert not parallel_labelling(config(labels_run), ray), "--labels-from: nothing to label"
+        parallel_labelling(cfg.resolved(), ray)
+    assert not parallel_labelling(cfg.resolved(), ExecutorConfig())
+    cfg.recipe = "thesis"
+    assert parallel_labelling(cfg.resolved(), ray)
+    assert not parallel_labelling(config(labels_run).resolved(), ray), "--labels-from: nothing"
 
 
 def test_routed_batch_norm_normalises_replay_frames_by_their_own_statistics():
@@ -470,11 +472,11 @@ def _args(m: torch.nn.Module) -> tuple:
 
 
 def test_independent_mode_with_mix_replays_source_frames_only(inputs, tmp_path):
-    from mapsam.adaptation.sequence import MODELS_DIR
+    from mapsam.adaptation.layout import MODELS_DIR
 
     scenes, source, labels_run, ckpt = inputs
     cfg = config(labels_run, mix=1.0)
-    cfg.mode = "independent"
+    cfg.recipe = "thesis"
     both = adapt_sequence(scenes, ckpt, tmp_path / "both", cfg, [source], [source])
     assert [s["replay_frames"] for s in both["steps"]] == [5, 5], "source only, no earlier scene"
     adapt_sequence(scenes[1:], ckpt, tmp_path / "alone", cfg, [source], [source])
@@ -484,12 +486,13 @@ def test_independent_mode_with_mix_replays_source_frames_only(inputs, tmp_path):
 
 
 def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp_path):
-    from mapsam.adaptation.sequence import MODELS_DIR, trained_end
+    from mapsam.adaptation.layout import MODELS_DIR
+    from mapsam.adaptation.record import trained_end
     from mapsam.report.adaptation import adaptation_table
 
     scenes, source, labels_run, ckpt = inputs
     cfg = config(labels_run)
-    cfg.mode = "independent"
+    cfg.recipe = "thesis"
     rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "half", cfg, [source], [source])
     step = rec["steps"][0]
     assert step["merge"] == 0.5, "the independent mode's default share"
@@ -536,3 +539,127 @@ def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp
     cfg.merge = 1.5
     with pytest.raises(InputError, match="must be in"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "bad", cfg, [source], [source])
+
+
+# -- recipes, per-domain heads, relabelling rounds ---------------------------------------------
+
+
+def test_recipes_set_their_settings_together_and_given_flags_override():
+    from mapsam.adaptation.config import RECIPES
+
+    default = AdaptConfig().resolved()
+    assert default.recipe == "bn-domain"
+    assert (default.mode, default.bn, default.train_params) == ("independent", "domain", "bn")
+    assert (default.merge, default.replay.mix, default.augment.crop) == (1.0, 0.0, 0.5)
+    thesis = AdaptConfig(recipe="thesis").resolved()
+    assert (thesis.train_params, thesis.merge) == ("all", 0.5)
+    for name, recipe in RECIPES.items():  # every recipe runs as it is: none refuses itself
+        cfg = AdaptConfig(recipe=name).resolved()
+        assert (cfg.mode, cfg.train_params, cfg.replay.mix) == (
+            recipe.mode, recipe.train_params, recipe.mix)  # fmt: skip
+    # A given value overrides the recipe's, the rest stays the recipe's.
+    over = AdaptConfig(recipe="sequential-replay", merge=0.7).resolved()
+    assert (over.mode, over.merge, over.replay.mix) == ("sequential", 0.7, 1.0)
+    # Batches of 2 are refused only where the recipe replays (batch norm needs 2 own frames).
+    small = TrainConfig(batch_size=2)
+    assert AdaptConfig(train=small).resolved().train.batch_size == 2
+    with pytest.raises(InputError, match=r"--batch-size 2 with --mix 1 \(from --recipe sequen"):
+        AdaptConfig(recipe="sequential-replay", train=small).resolved()
+    # A contradiction names both flags and where each came from.
+    with pytest.raises(InputError) as e:
+        AdaptConfig(replay=ReplayConfig(mix=1.0)).resolved()
+    assert "--train-params bn (from --recipe bn-domain)" in str(e.value)
+    assert "--mix 1 (given)" in str(e.value)
+    assert AdaptConfig(recipe="bn-domain", train_params="all", merge=0.5).resolved().merge == 0.5
+
+
+def test_cli_adapt_states_its_recipe_and_refuses_contradictions(inputs, tmp_path, capsys):
+    scenes, _, labels_run, ckpt = inputs
+    with pytest.raises(SystemExit):
+        main(["adapt", "--help"])
+    text = "".join(capsys.readouterr().out.split())
+    assert "(default:bn-domain)" in text and "bn-domain:eachscenefromthesourcemodel" in text
+    out = tmp_path / "refused"
+    args = ["adapt", str(scenes[0]), "--checkpoint", str(ckpt), "--out", str(out),
+            "--labels-from", str(labels_run)]  # fmt: skip
+    assert main([*args, "--train-params", "bn-head", "--bn", "frozen"]) == 2
+    err = capsys.readouterr().err
+    assert "--train-params bn-head (given)" in err and "--bn frozen (given)" in err
+    assert not out.exists(), "refused before the folder was made"
+
+
+def test_head_domain_keeps_the_source_network_and_a_head_per_domain(inputs, tmp_path):
+    from mapsam.adaptation.layout import MODELS_DIR
+    from mapsam.segmentation.inference import Labeler
+
+    scenes, source, labels_run, ckpt = inputs
+    cfg = config(labels_run)
+    cfg.recipe, cfg.bn_lr, cfg.head_lr = "head-domain", 1e-2, 1e-2
+    rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "run", cfg, [source], [source])
+    assert rec["recipe"] == "head-domain" and rec["config"]["train_params"] == "bn-head"
+    adapted = load_checkpoint(tmp_path / "run" / MODELS_DIR / "target_0.pt")
+    source_net = load_checkpoint(ckpt).model.state_dict()
+    assert _same_weights(adapted.model.state_dict(), source_net), "the source runs the source"
+    assert rec["steps"][0]["source_val_after"] == rec["baseline"]["source_val"]
+    own = adapted.bn_domains["target_0"]
+    head = [k for k in own if k.startswith("classifier.") and not k.endswith(("running_mean",
+            "running_var", "num_batches_tracked"))]  # fmt: skip
+    assert "classifier.4.weight" in head and "classifier.1.weight" in head
+    assert not torch.equal(own["classifier.4.weight"], source_net["classifier.4.weight"])
+    assert not any(k.startswith("backbone.") and k.endswith("conv.weight") for k in own)
+    scene = Scene(scenes[0], size=SIZE)
+    rgb = np.stack([scene.read_rgb(i) for i in scene.frame_ids[:4]])
+    auto = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains)
+    plain = Labeler(adapted.model, "cpu", bn_domains=adapted.bn_domains, domain="source")
+    assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
+    assert _same_weights(adapted.model.state_dict(), source_net), "the head put back after"
+
+
+@pytest.mark.slow
+def test_a_second_round_labels_with_the_adapted_network_and_resumes(inputs, tmp_path,
+                                                                     monkeypatch):  # fmt: skip
+    """Round 2 relabels the scene through the pipeline with round 1's network (its domain's
+    batch norm applied) and trains again from the source; a kill inside round 2 resumes to the
+    same network."""
+    import mapsam.adaptation.sequence as sequence
+    from mapsam.adaptation.layout import MODELS_DIR, labels_root, round_model_path
+    from mapsam.config import to_dict
+    from mapsam.io import file_sha256
+    from mapsam.pipeline.config import RunConfig
+
+    scenes, source, labels_run, ckpt = inputs
+    run_cfg = RunConfig()
+    run_cfg.frames.every = 2
+    run_cfg.map.voxel_size = 0.1
+    write_json(tmp_path / "pipeline.json", to_dict(run_cfg))
+    cfg = config(labels_run)
+    cfg.recipe, cfg.rounds, cfg.labels = "bn-domain", 2, "pseudo"
+    cfg.pipeline_config, cfg.bn_lr = tmp_path / "pipeline.json", 1e-2
+    whole = adapt_sequence(scenes[:1], ckpt, tmp_path / "whole", cfg, [source], [source])
+    first, second = whole["steps"][0]["rounds"]
+    assert Path(first["labels"]).parent.parent == labels_run
+    r2 = labels_root(tmp_path / "whole", 1) / "target_0"
+    assert Path(second["labels"]).parent == r2
+    stage = json.loads((r2 / "deeplab" / "stage.json").read_text())
+    kept = round_model_path(tmp_path / "whole", 0, "target_0", 0)
+    assert stage["params"]["checkpoint"] == file_sha256(kept), "labelled by round 1's network"
+    assert load_checkpoint(kept).bn_domains["target_0"], "with its domain's batch norm"
+    assert whole["steps"][0]["after"] == second["after"]
+    assert [r["round"] for r in whole["summary"]["rounds"]] == [1, 2]
+
+    real_fit = sequence.fit
+
+    def killed_in_round_two(*args, **kw):
+        if kw["run_config"].get("round") == 2:
+            raise KeyboardInterrupt
+        return real_fit(*args, **kw)
+
+    monkeypatch.setattr(sequence, "fit", killed_in_round_two)
+    with pytest.raises(KeyboardInterrupt):
+        adapt_sequence(scenes[:1], ckpt, tmp_path / "killed", cfg, [source], [source])
+    monkeypatch.setattr(sequence, "fit", real_fit)
+    resumed = adapt_sequence(scenes[:1], ckpt, tmp_path / "killed", cfg, [source], [source])
+    assert resumed["steps"][0]["rounds"][1]["after"] == second["after"]
+    a = load_checkpoint(tmp_path / "whole" / MODELS_DIR / "target_0.pt")
+    b = load_checkpoint(tmp_path / "killed" / MODELS_DIR / "target_0.pt")
+    assert _same_weights(a.bn_domains["target_0"], b.bn_domains["target_0"])

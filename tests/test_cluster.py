@@ -168,7 +168,8 @@ def test_a_killed_worker_is_retried_and_resumes(ray_instance, inputs, tmp_path, 
 
 def test_independent_adaptation_labels_on_ray_as_here(ray_instance, inputs, tmp_path):
     from mapsam.adaptation.config import AdaptConfig, ReplayConfig
-    from mapsam.adaptation.sequence import LABELS_DIR, adapt_sequence
+    from mapsam.adaptation.layout import LABELS_DIR
+    from mapsam.adaptation.sequence import adapt_sequence
     from mapsam.config import to_dict
     from mapsam.io import write_json
     from mapsam.segmentation.config import TrainConfig

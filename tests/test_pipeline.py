@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import write_tiny_scene
-from mapsam.adaptation.sequence import labels_from_run
+from mapsam.adaptation.labelling import labels_from_run
 from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.errors import InputError

@@ -10,6 +10,8 @@ measured, it kept far more of the source score for a little less gain on the tar
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -28,7 +30,7 @@ LabelSource = Literal["refined", "pseudo"]
 
 AdaptMode = Literal["sequential", "independent"]
 BNMode = Literal["domain", "adapt", "frozen"]
-TrainedParams = Literal["all", "bn"]
+TrainedParams = Literal["all", "bn", "bn-head"]
 
 
 def _adapt_train() -> TrainConfig:
@@ -46,9 +48,8 @@ class ReplayConfig:
     )
     mix: float | None = option(
         None,
-        "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay; "
-        "default: the mode's, 1 when sequential, 0 when independent as in the thesis code, "
-        "which given there replays source frames only)",
+        "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay; in "
+        "the independent mode source frames only); default: the recipe's",
     )
 
     def validate(self) -> ReplayConfig:
@@ -60,38 +61,94 @@ class ReplayConfig:
         return self
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """A named adaptation setting: the choices that only work together, set together."""
+
+    mode: AdaptMode
+    bn: BNMode
+    train_params: TrainedParams
+    merge: float
+    mix: float
+    crop: float
+    summary: str
+
+
+RECIPES: dict[str, Recipe] = {
+    "bn-domain": Recipe(
+        "independent", "domain", "bn", 1.0, 0.0, 0.5,
+        "each scene from the source model, only batch norm's scale and shift trained and kept "
+        "per domain, half crops: +5.4 mean gain, nothing lost on the source (the measured best)",
+    ),
+    "head-domain": Recipe(
+        "independent", "domain", "bn-head", 1.0, 0.0, 0.5,
+        "as bn-domain, and the decoder head trained and kept per domain too (more of what the "
+        "labels teach; the source still runs the source network)",
+    ),
+    "thesis": Recipe(
+        "independent", "domain", "all", 0.5, 0.0, 0.5,
+        "the thesis code's protocol: each scene from the source model, every weight trained, "
+        "kept half-way to the source (WiSE-FT), batch norm per domain",
+    ),
+    "sequential-replay": Recipe(
+        "sequential", "domain", "all", 1.0, 1.0, 0.5,
+        "scene after scene from the weights adapted so far, every weight trained, earlier "
+        "scenes and source frames replayed 1:1, batch norm per domain",
+    ),
+}  # fmt: skip
+DEFAULT_RECIPE = "bn-domain"
+RECIPE_FIELDS = ("mode", "bn", "train_params", "merge", "mix", "crop")
+"""The settings a recipe sets; a flag given for one of them overrides the recipe's."""
+
+
+def _recipe_help() -> str:
+    return "; ".join(f"{name}: {r.summary}" for name, r in RECIPES.items())
+
+
 @dataclass
 class AdaptConfig:
-    """Fine-tuning DeepLabV3 scene after scene on its own pseudo or refined labels."""
+    """Fine-tuning DeepLabV3 scene after scene on its own pseudo or refined labels.
 
-    mode: AdaptMode = option(
-        "sequential",
+    The settings that a recipe sets (:data:`RECIPE_FIELDS`) are None here until
+    :meth:`resolved` fills them from ``recipe``; a value given for one overrides the recipe."""
+
+    recipe: str = option(DEFAULT_RECIPE, _recipe_help(), choices=tuple(RECIPES))
+    mode: AdaptMode | None = option(
+        None,
         "sequential: each scene starts from the weights adapted so far, with replay; "
-        "independent: each scene from the source checkpoint, no replay unless --mix is given (the "
-        "thesis code)",
+        "independent: each scene from the source checkpoint, no replay unless --mix is given "
+        "(the thesis code); default: the recipe's",
     )
-    bn: BNMode = option(
-        "domain",
+    bn: BNMode | None = option(
+        None,
         "batch norm: domain = statistics adapted per domain and stored beside the source's, "
         "picked by the scene at inference; adapt = one set that follows training; "
-        "frozen = the source statistics throughout",
+        "frozen = the source statistics throughout; default: the recipe's",
     )
-    train_params: TrainedParams = option(
-        "all",
+    train_params: TrainedParams | None = option(
+        None,
         "which weights a scene trains: all; bn = only batch norm's scale and shift, kept per "
-        "domain beside its statistics (with --bn domain, no replay), so nothing the source "
-        "domain uses changes",
+        "domain beside its statistics; bn-head = those and the decoder head, kept per domain "
+        "(both need --bn domain and no replay, so nothing the source domain uses changes); "
+        "default: the recipe's",
     )
     bn_lr: float = option(
         1e-3,
-        "learning rate of --train-params bn (TENT's Adam 1e-3; the whole network's 1e-5 "
-        "barely moves batch norm's few weights)",
+        "learning rate of batch norm's scale and shift when only per-domain parameters train "
+        "(TENT's Adam 1e-3; the whole network's 1e-5 barely moves so few weights)",
     )
+    head_lr: float = option(1e-4, "learning rate of the decoder head under --train-params bn-head")
     merge: float | None = option(
         None,
         "share of the way from a scene's starting weights to its trained ones that the adapted "
-        "network keeps (weight-space ensembling, WiSE-FT; 1 = the trained weights; default: "
-        "1 sequential or with --train-params bn, else 0.5 as measured)",
+        "network keeps (weight-space ensembling, WiSE-FT; 1 = the trained weights); default: "
+        "the recipe's",
+    )
+    rounds: int = option(
+        1,
+        "relabelling rounds per scene: after a scene adapts, the pipeline labels it again "
+        "with the adapted network and the scene adapts again from its start on the new labels "
+        "(needs labelling here: no --labels-from beyond the first round's)",
     )
     labels: LabelSource = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
@@ -107,22 +164,68 @@ class AdaptConfig:
         None, "ScanNet's scannetv2-labels.combined.tsv, for scenes whose GT holds raw ScanNet ids"
     )
     train: TrainConfig = field(default_factory=_adapt_train)
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(crop=None))
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
-    def replay_mix(self) -> float:
-        """Replay frames per scene frame: the one given, else the mode's default."""
-        if self.replay.mix is not None:
-            return self.replay.mix
-        return 1.0 if self.mode == "sequential" else 0.0
+    def given(self) -> dict[str, object]:
+        """The recipe settings given explicitly (not None), by field name."""
+        values = {
+            "mode": self.mode, "bn": self.bn, "train_params": self.train_params,
+            "merge": self.merge, "mix": self.replay.mix, "crop": self.augment.crop,
+        }  # fmt: skip
+        return {k: v for k, v in values.items() if v is not None}
 
-    def merge_share(self) -> float:
-        """The share of the trained weights kept: the one given, else the default: 1 when
-        sequential or when only batch norm trains (merging keeps the source, and then nothing
-        the source uses moves), else 0.5."""
-        if self.merge is not None:
-            return self.merge
-        return 1.0 if self.mode == "sequential" or self.train_params == "bn" else 0.5
+    def resolved(self) -> AdaptConfig:
+        """A copy with every recipe setting filled in (the recipe's unless given) and checked
+        together; a contradiction names both flags and where each value came from."""
+        if self.recipe not in RECIPES:
+            raise InputError(f"--recipe {self.recipe}: unknown (one of {', '.join(RECIPES)})")
+        recipe = RECIPES[self.recipe]
+        given = self.given()
+        value = {k: given.get(k, getattr(recipe, k)) for k in RECIPE_FIELDS}
+
+        def describe(name: str) -> str:
+            shown = f"{value[name]:g}" if isinstance(value[name], float) else value[name]
+            origin = "given" if name in given else f"from --recipe {self.recipe}"
+            return f"--{name.replace('_', '-')} {shown} ({origin})"
+
+        per_domain = value["train_params"] != "all"
+        if per_domain and value["bn"] != "domain":
+            raise InputError(
+                f"{describe('train_params')} keeps the trained parameters per domain: it needs "
+                f"--bn domain, not {describe('bn')}"
+            )
+        if per_domain and value["mix"] > 0:
+            raise InputError(
+                f"{describe('train_params')} trains only per-domain parameters, and "
+                f"{describe('mix')} replays other domains' frames, which would train nothing "
+                "they use; give --mix 0, or --train-params all (e.g. --recipe thesis)"
+            )
+        if not 0 <= value["merge"] <= 1:
+            raise InputError(
+                f"{describe('merge')}: the share of the trained weights must be in [0, 1]"
+            )
+        if not 0 < value["crop"] <= 1:
+            raise InputError(f"{describe('crop')}: the crop share must be in (0, 1]")
+        own = self.train.batch_size / (1 + value["mix"])
+        if value["bn"] == "domain" and value["mix"] > 0 and own < 2:
+            raise InputError(
+                f"--batch-size {self.train.batch_size} with {describe('mix')} and "
+                f"{describe('bn')}: a batch holds {own:.1f} of the scene's own frames, and batch "
+                "norm needs 2 to adapt the scene's statistics; use --batch-size "
+                f">= {math.ceil(2 * (1 + value['mix']))} or a smaller --mix"
+            )
+        if self.rounds < 1:
+            raise InputError(f"--rounds {self.rounds}: must be >= 1")
+        return dataclasses.replace(
+            self,
+            mode=value["mode"],
+            bn=value["bn"],
+            train_params=value["train_params"],
+            merge=value["merge"],
+            replay=dataclasses.replace(self.replay, mix=value["mix"]).validate(),
+            augment=dataclasses.replace(self.augment, crop=value["crop"]),
+        )
 
 
 @dataclass

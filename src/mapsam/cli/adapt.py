@@ -1,8 +1,10 @@
-"""``mapsam adapt SCENES... --checkpoint CKPT --labels refined|pseudo --out RUN``.
+"""``mapsam adapt SCENES... --checkpoint CKPT [--recipe NAME] --out RUN``.
 
-Fine-tunes the network on each scene in turn with replay (see mapsam.adaptation.sequence);
-writes RUN/adapt.json (before/after per scene, forgetting), RUN/adapt.png and RUN/adapt.md, and a
-checkpoint per scene under RUN/checkpoints/. Re-running the same command resumes.
+Adapts the network to each scene by the recipe (default ``bn-domain``: each scene from the source
+model, only batch norm trained and kept per domain; see mapsam.adaptation.config.RECIPES and
+mapsam.adaptation.sequence); writes RUN/adapt.json (before/after per scene and round,
+forgetting), RUN/adapt.png and RUN/adapt.md, and a checkpoint per scene under RUN/checkpoints/.
+Re-running the same command resumes.
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-HELP = "fine-tune DeepLabV3 scene after scene on its own refined/pseudo labels, with replay"
+HELP = (
+    "adapt DeepLabV3 to each scene on its own refined/pseudo labels (recipe bn-domain by default)"
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,29 +49,37 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.config import AdaptConfig
-    from mapsam.adaptation.sequence import ADAPT_KIND, FIGURE_FILE, METRICS_FILE, adapt_sequence
+    from mapsam.adaptation.layout import ADAPT_KIND, FIGURE_FILE, RECORD_FILE, TABLE_FILE
+    from mapsam.adaptation.sequence import adapt_sequence
     from mapsam.config import from_args
     from mapsam.io import write_bytes, write_text
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.report.adaptation import adaptation_figure, adaptation_table
 
-    cfg = from_args(AdaptConfig, args)
-    executor = from_args(ExecutorConfig, args).validate()  # before the folder is made
+    cfg = from_args(AdaptConfig, args).resolved()  # checked before the folder is made
+    executor = from_args(ExecutorConfig, args).validate()
+    print(f"recipe {cfg.recipe}: --mode {cfg.mode} --bn {cfg.bn} --train-params "
+          f"{cfg.train_params} --merge {cfg.merge:g} --mix {cfg.replay.mix:g} --crop "
+          f"{cfg.augment.crop:g} --rounds {cfg.rounds}", flush=True)  # fmt: skip
 
     def report(step: dict) -> None:
-        before, after, teacher = step["before"], step["after"], step["label_miou"]
-        scores = f"val mIoU {before:.1f} -> {after:.1f}" if after is not None else "no GT"
-        if teacher is not None:
-            scores += f" (labels {teacher:.1f})"
-        print(
-            f"{step['scene']}: {step['train_frames']} frames + {step['replay_frames']} replay, "
-            f"{scores}, trained {step['train_seconds']:.0f} s",
-            flush=True,
-        )
+        before = step["before"]
+        for r in step["rounds"]:
+            after, teacher = r["after"], r["label_miou"]
+            scores = f"val mIoU {before:.1f} -> {after:.1f}" if after is not None else "no GT"
+            if teacher is not None:
+                scores += f" (labels {teacher:.1f})"
+            named = f" round {r['round']}" if len(step["rounds"]) > 1 else ""
+            print(
+                f"{step['scene']}{named}: {r['train_frames']} frames + {step['replay_frames']} "
+                f"replay, {scores}",
+                flush=True,
+            )
+        print(f"{step['scene']}: trained {step['train_seconds']:.0f} s", flush=True)
 
     out = Path(args.out)
-    with owned_folder(out, ADAPT_KIND, legacy_record=METRICS_FILE):
+    with owned_folder(out, ADAPT_KIND, legacy_record=RECORD_FILE):
         result = adapt_sequence(
             args.scenes,
             args.checkpoint,
@@ -80,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         )
         runs = {cfg.labels: result}
         write_bytes(out / FIGURE_FILE, adaptation_figure(runs))
-        write_text(out / "adapt.md", adaptation_table(runs) + f"\n![adaptation]({FIGURE_FILE})\n")
+        write_text(out / TABLE_FILE, adaptation_table(runs) + f"\n![adaptation]({FIGURE_FILE})\n")
     s = result["summary"]
     if s.get("mean_after") is None:
         print("no scene has GT validation frames: nothing scored")
@@ -93,5 +105,5 @@ def run(args: argparse.Namespace) -> int:
             + (f"; source validation {change:+.1f}" if change is not None else "")
         )
     models = "model.pt" if cfg.mode == "sequential" else "models/"
-    print(f"run folder: {out} ({METRICS_FILE}, {FIGURE_FILE}, adapt.md, {models}, checkpoints/)")
+    print(f"run folder: {out} ({RECORD_FILE}, {FIGURE_FILE}, {TABLE_FILE}, {models}, checkpoints/)")
     return 0

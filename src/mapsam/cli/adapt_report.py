@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from mapsam.adaptation.sequence import METRICS_FILE
+    from mapsam.adaptation.layout import RECORD_FILE
     from mapsam.errors import InputError
     from mapsam.io import read_json, write_bytes, write_text
     from mapsam.report.adaptation import adaptation_figure, adaptation_table
@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     if len(names) != len(args.runs):
         raise InputError(f"{len(names)} names for {len(args.runs)} runs")
     runs = {
-        n: read_json(Path(r) / METRICS_FILE, "adaptation metrics")
+        n: read_json(Path(r) / RECORD_FILE, "adaptation metrics")
         for n, r in zip(names, args.runs, strict=True)
     }
     scenes = {tuple(rec["scenes"]) for rec in runs.values()}

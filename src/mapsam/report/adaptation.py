@@ -8,12 +8,16 @@ on every scene and on the source validation set (forgetting).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mapsam.adaptation.sequence import trained_end
+from mapsam import labels as nyu40
+from mapsam.adaptation.record import trained_end
+from mapsam.report import panels
 from mapsam.report.figures import figure_png
+from mapsam.report.tables import Table
 
 SOURCE_VAL = "source val"
 
@@ -108,3 +112,70 @@ def adaptation_figure(runs: Mapping[str, dict[str, Any]]) -> bytes:
     data = figure_png(fig)
     plt.close(fig)
     return data
+
+
+def scene_table(rec: dict[str, Any]) -> Table:
+    """Per scene: the training labels' mIoU, the source model and the adapted network on the
+    validation frames, the gain, and per relabelling round its labels and gain."""
+    rounds = max((len(st.get("rounds") or [1]) for st in rec["steps"]), default=1)
+    extra = [f"round {r + 1}: labels / gain" for r in range(rounds)] if rounds > 1 else []
+    rows = []
+    for st in rec["steps"]:
+        gain = None if st["after"] is None or st["before"] is None else st["after"] - st["before"]
+        cells = [st["scene"], _fmt(st["label_miou"]), _fmt(st["before"]), _fmt(st["after"]),
+                 _fmt(gain, True)]  # fmt: skip
+        if extra:
+            cells += [f"{_fmt(r['label_miou'])} / {_fmt(r['gain'], True)}" for r in st["rounds"]]
+        rows.append(cells)
+    return Table(
+        "Adaptation per scene (validation frames, mIoU %)",
+        ["scene", "training labels", "source model", "adapted", "gain", *extra],
+        rows,
+        signed={4},
+    )
+
+
+def network_of(root: Path, rec: dict[str, Any], step: dict[str, Any]) -> Path:
+    """The adapted network that scored ``step``: the scene's own (independent) or the one after
+    the sequence."""
+    from mapsam.adaptation.layout import MODEL_FILE
+
+    return root / (step.get("model") or MODEL_FILE)
+
+
+def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes | None:
+    """RGB | GT | source model | adapted network on ``per_scene`` validation frames of every
+    scored scene (spread over its validation part), each with its own mIoU; None when no scene
+    has GT validation frames."""
+    from mapsam.adaptation.config import AdaptConfig
+    from mapsam.config import from_args
+    from mapsam.data.scannet import Scene
+    from mapsam.data.selection import select_frames
+    from mapsam.evaluation import ConfusionMatrix
+    from mapsam.segmentation.checkpoint import load_checkpoint
+    from mapsam.segmentation.inference import Labeler
+    from mapsam.segmentation.train import spread
+
+    cfg = from_args(AdaptConfig, rec["config"])
+    source = load_checkpoint(rec["checkpoint"]).model
+    rows = []
+    for step, scene_dir in zip(rec["steps"], rec["scenes"], strict=True):
+        scene = Scene(scene_dir, size=cfg.size, label_map=cfg.label_map)
+        frames = spread(select_frames(scene).validation, per_scene)
+        if step["after"] is None or not frames:
+            continue
+        adapted = load_checkpoint(network_of(root, rec, step))
+        nets = {
+            "source model": Labeler(source, "cpu", batch_size=1),
+            "adapted": Labeler(adapted.model, "cpu", batch_size=1, bn_domains=adapted.bn_domains),
+        }
+        for i in frames:
+            rgb, gt = scene.read_rgb(i), scene.read_gt(i)
+            tiles = [panels.tile(rgb, f"{scene.name} #{i}"), panels.tile(nyu40.colorize(gt), "GT")]
+            for name, net in nets.items():
+                labels = net.predict(rgb[None], scene).labels[0]
+                cm = ConfusionMatrix()
+                cm.update(labels, gt)
+                tiles.append(panels.tile(nyu40.colorize(labels), f"{name} {100 * cm.miou:.1f}"))
+            rows.append(np.concatenate(tiles, axis=1))
+    return panels.panel_png(rows) if rows else None

@@ -57,7 +57,45 @@ def _panel_pair(res: Results) -> tuple[CellResult, list[CellResult]] | None:
     return calc, [c for c in (grid, calc) if c is not None]
 
 
-def write_report(run_root: str | Path) -> tuple[Path, Path]:
+def adaptation_section(adapt_root: Path, out: Path) -> tuple[list[str], list[str]]:
+    """HTML and markdown of a ``mapsam adapt`` run: per scene the labels it trained on, the
+    source model and the adapted network on its validation frames; the figure; the same frames
+    side by side. Images are also written into ``out``."""
+    from mapsam.adaptation.layout import RECORD_FILE
+    from mapsam.io import read_json
+    from mapsam.report.adaptation import adaptation_figure, examples_png, scene_table
+
+    rec = read_json(adapt_root / RECORD_FILE, "adaptation record")
+    s = rec.get("summary", {})
+    intro = (
+        f"Recipe {rec.get('recipe', 'not recorded')} ({adapt_root}): the network adapted to each "
+        "scene on the labels above, without GT, scored against GT on the scene's validation "
+        "frames (the last 20% of its valid frames, never trained on)."
+    )
+    if s.get("mean_gain") is not None:
+        intro += (
+            f" Mean: source model {s['mean_source_model']:.1f}, adapted {s['mean_after']:.1f} "
+            f"({s['mean_gain']:+.1f}); the training labels scored {s['mean_label_miou']:.1f}."
+        )
+    table = scene_table(rec)
+    figure = adaptation_figure({rec.get("recipe", "adapted"): rec})
+    write_bytes(out / "adaptation.png", figure)
+    body = ["<h2>Adaptation</h2>", f"<p>{html.escape(intro)}</p>", table.to_html(),
+            _img(figure, "adaptation figure")]  # fmt: skip
+    md = ["## Adaptation", "", intro, "", table.to_markdown(), "![adaptation](adaptation.png)", ""]
+    examples = examples_png(adapt_root, rec)
+    if examples is not None:
+        write_bytes(out / "adaptation_examples.png", examples)
+        note = "RGB | GT | source model | adapted network — per-frame mIoU in each title"
+        body += ["<h3>Validation frames</h3>", f"<p class='note'>{note}</p>",
+                 _img(examples, "validation frames before and after adapting")]  # fmt: skip
+        md += ["### Validation frames", "", note, "", "![examples](adaptation_examples.png)", ""]
+    return body, md
+
+
+def write_report(run_root: str | Path, adapt_root: str | Path | None = None) -> tuple[Path, Path]:
+    """``RUN/report.html`` and ``RUN/report.md``; with ``adapt_root`` (a ``mapsam adapt`` run on
+    this run's labels) an adaptation section too."""
     res = load_results(run_root)
     tables = all_tables(res)
     body = [
@@ -100,6 +138,10 @@ def write_report(run_root: str | Path) -> tuple[Path, Path]:
                 write_bytes(res.root / name, data)
                 md.append(f"### {title}\n\n![{title}]({name})\n")
         body.append(_legend(res))
+    if adapt_root is not None:
+        adapt_body, adapt_md = adaptation_section(Path(adapt_root), res.root)
+        body += adapt_body
+        md += adapt_md
     record = {"run": res.config, "experiment": res.experiment}
     body += [
         "<h2>Configuration</h2>",

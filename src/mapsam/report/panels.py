@@ -39,7 +39,8 @@ def pick_frames(res: Results, cell: CellResult, count: int = 3) -> dict[str, lis
     return {"best": best, "worst": worst}
 
 
-def _tile(image: np.ndarray, title: str) -> np.ndarray:
+def tile(image: np.ndarray, title: str) -> np.ndarray:
+    """``image`` (RGB) scaled to the panel height, with ``title`` in its top-left corner."""
     h, w = image.shape[:2]
     out = cv2.resize(
         image, (round(w * PANEL_HEIGHT / h), PANEL_HEIGHT), interpolation=cv2.INTER_NEAREST
@@ -63,9 +64,9 @@ def panel(res: Results, scene: str, frame_id: int, cells: list[CellResult]) -> n
     gt = sc.read_gt(frame_id)
     per = first["evaluation"]["per_frame"][str(frame_id)]
     tiles = [
-        _tile(sc.read_rgb(frame_id), f"{scene} #{frame_id}"),
-        _tile(nyu40.colorize(gt), "GT"),
-        _tile(
+        tile(sc.read_rgb(frame_id), f"{scene} #{frame_id}"),
+        tile(nyu40.colorize(gt), "GT"),
+        tile(
             nyu40.colorize(_labels(res.root, first["dirs"]["pseudo"], frame_id)),
             f"pseudo {per['pseudo']:.1f}",
         ),
@@ -74,7 +75,7 @@ def panel(res: Results, scene: str, frame_id: int, cells: list[CellResult]) -> n
         m = c.per_scene[scene]
         score = m["evaluation"]["per_frame"][str(frame_id)].get("refined", float("nan"))
         refined = _labels(res.root, m["dirs"]["refined"], frame_id)
-        tiles.append(_tile(nyu40.colorize(refined), f"{c.strategy} {score:.1f}"))
+        tiles.append(tile(nyu40.colorize(refined), f"{c.strategy} {score:.1f}"))
     return np.concatenate(tiles, axis=1)
 
 

@@ -7,9 +7,11 @@ target's statistics serve the target while the source keeps its own, so much of 
 where it was made and the source does not pay for it. A checkpoint holds the model's own
 statistics (the source's) in its weights and the adapted ones under ``bn_domains``
 (domain name -> buffer name -> tensor); :class:`mapsam.segmentation.inference.Labeler`
-applies the set of the scene it processes. A set may also hold batch norm's scale and shift
-(``affine``): then a domain has its own of those too, as in domain-specific batch norm (Chang
-et al., "Domain-Specific Batch Normalization for Unsupervised Domain Adaptation").
+applies the set of the scene it processes. A set may also hold trained parameters: batch norm's
+scale and shift (then a domain has its own of those too, as in domain-specific batch norm, Chang
+et al., "Domain-Specific Batch Normalization for Unsupervised Domain Adaptation"), and with them
+the decoder head (a domain's own classifier on the source's features). Whatever a set holds,
+the model's own tensors stay the source's, so the source domain runs the source network.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 from functools import partial
+from typing import Literal
 
 import torch
 from torch import nn
@@ -32,19 +35,38 @@ SOURCE = "source"
 
 STATISTICS = ("running_mean", "running_var", "num_batches_tracked")
 AFFINE = ("weight", "bias")
+HEAD = "classifier."
+"""The decoder head's parameter names start so (torchvision's DeepLabV3, every backbone)."""
+DomainParams = Literal["none", "bn", "bn-head"]
+"""Which trained parameters a domain keeps its own of: none (statistics only), batch norm's scale
+and shift, or those and the decoder head."""
 
 
-def bn_state(model: nn.Module, affine: bool = False) -> BNState:
-    """Copies of every batch-norm running statistic (and with ``affine`` its scale and shift),
-    keyed as in ``model.state_dict()``."""
+def domain_parameters(model: nn.Module, kept: DomainParams) -> list[str]:
+    """The names of the parameters that ``kept`` gives each domain its own of."""
+    if kept == "none":
+        return []
+    names = []
+    for n, m in model.named_modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.affine:
+            names += [f"{n}.{k}" if n else k for k in AFFINE]
+    if kept == "bn-head":
+        names += [n for n, _ in model.named_parameters() if n.startswith(HEAD) and n not in names]
+    return names
+
+
+def bn_state(model: nn.Module, params: Sequence[str] = ()) -> BNState:
+    """Copies of every batch-norm running statistic and of the parameters named ``params``
+    (see :func:`domain_parameters`), keyed as in ``model.state_dict()``."""
     out = {}
     for name, m in model.named_modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):
-            for key in STATISTICS + (AFFINE if affine else ()):
+            for key in STATISTICS:
                 value = getattr(m, key)
                 if value is not None:
                     out[f"{name}.{key}" if name else key] = value.detach().clone()
-    return out
+    held = dict(model.named_parameters())
+    return out | {k: held[k].detach().clone() for k in params}
 
 
 def _tensors(model: nn.Module, keys: Iterable[str]) -> dict[str, torch.Tensor]:

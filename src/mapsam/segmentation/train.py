@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,9 +122,17 @@ def lr_factor(step: int, total: int, cfg: TrainConfig) -> float:
     return max(0.0, 1 - (step - cfg.warmup_steps) / rest) ** cfg.poly_power
 
 
-def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
-    """``cfg.optimizer`` over the trainable parameters (``fit`` and the online trainer)."""
-    params = [p for p in model.parameters() if p.requires_grad]
+def make_optimizer(
+    model: nn.Module, cfg: TrainConfig, learning_rates: Mapping[str, float] | None = None
+) -> torch.optim.Optimizer:
+    """``cfg.optimizer`` over the trainable parameters (``fit`` and the online trainer);
+    ``learning_rates`` gives the parameters it names their own rate (the others: ``cfg.lr``)."""
+    rates = learning_rates or {}
+    groups: dict[float, list[nn.Parameter]] = {}
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            groups.setdefault(rates.get(name, cfg.lr), []).append(p)
+    params = [{"params": ps, "lr": lr} for lr, ps in groups.items()]
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(params, cfg.lr, momentum=0.9, weight_decay=cfg.weight_decay)
     return torch.optim.Adam(params, cfg.lr, weight_decay=cfg.weight_decay)
@@ -190,6 +198,7 @@ def fit(
     logits: Callable[[torch.Tensor], torch.Tensor] | None = None,
     evaluators: dict[str, Evaluator] | None = None,
     routing: BNRouting | None = None,
+    learning_rates: Mapping[str, float] | None = None,
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.epochs``, checkpointing after every epoch.
 
@@ -203,7 +212,8 @@ def fit(
     images; the cached-features stage passes the head on encoder features); logits smaller
     than the targets are upsampled as DeepLabV3 does. ``evaluators`` add per-epoch scores
     (e.g. ``train``) beside ``val``, the network on ``val_samples``. ``routing`` normalises
-    the frames it names by other domains' batch-norm statistics (see :class:`BNRouting`).
+    the frames it names by other domains' batch-norm statistics (see :class:`BNRouting`);
+    ``learning_rates`` gives named parameters their own rate (see :func:`make_optimizer`).
     """
     if cfg.batch_size < 2:
         raise InputError(f"batch size {cfg.batch_size}: needs >= 2 (batch norm in the ASPP head)")
@@ -226,7 +236,7 @@ def fit(
     # keeps the speed and changes nothing measurable.
     torch.set_flush_denormal(True)
     model.to(device)
-    optimizer = make_optimizer(model, cfg)
+    optimizer = make_optimizer(model, cfg, learning_rates)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: lr_factor(step, total_steps, cfg)
     )

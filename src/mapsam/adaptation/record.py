@@ -1,0 +1,128 @@
+"""The adaptation run's record: scores of networks and labels, and the summary over scenes.
+
+Every gain stands beside the teacher's margin (the training labels' mIoU minus the network's
+before adapting): a scene can only gain where its labels are better than the network they teach.
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from mapsam.evaluation import ConfusionMatrix
+from mapsam.segmentation.bn_domains import BNState, using_bn
+from mapsam.segmentation.dataset import LabelledFrame, read_labels
+from mapsam.segmentation.inference import Labeler, evaluate
+
+
+def score(
+    model: nn.Module,
+    samples: Sequence[LabelledFrame],
+    device: torch.device,
+    bn: BNState | None = None,
+) -> float | None:
+    """mIoU (%) of the model (with batch-norm statistics ``bn``, default its own) on
+    GT-labelled samples; None when there are none."""
+    if not samples:
+        return None
+    with using_bn(model, bn):
+        return 100 * evaluate(Labeler(model, device, batch_size=4), samples).miou
+
+
+def score_labels(samples: Sequence[LabelledFrame]) -> float | None:
+    """mIoU of the training labels themselves against GT (how good the teacher was)."""
+    cm = ConfusionMatrix()
+    scored = False
+    for s in samples:
+        truth = s.scene.read_gt(s.frame_id) if s.scene.has_gt else None
+        if truth is not None and truth.any():
+            cm.update(read_labels(s), truth)
+            scored = True
+    return 100 * cm.miou if scored else None
+
+
+def mean_of(values: Sequence[float | None]) -> float | None:
+    kept = [v for v in values if v is not None]
+    return statistics.fmean(kept) if kept else None
+
+
+def was_merged(steps: Sequence[dict[str, Any]]) -> bool:
+    """Whether every step kept a merged network and scored its trained weights beside it."""
+    return bool(steps) and all(s.get("trained") for s in steps)
+
+
+def summarize(record: dict[str, Any]) -> dict[str, Any]:
+    """Mean before/after gain per scene, forgetting of earlier scenes, drop on source val."""
+    steps = record["steps"]
+    gains = [s["after"] - s["before"] for s in steps if s["after"] is not None]
+    out: dict[str, Any] = {
+        "mean_source_model": mean_of([record["baseline"]["scenes"][s["scene"]] for s in steps]),
+        "mean_before": mean_of([s["before"] for s in steps]),
+        "mean_after": mean_of([s["after"] for s in steps]),
+        "mean_gain": mean_of(gains),
+        "mean_label_miou": mean_of([s["label_miou"] for s in steps]),
+        "mean_teacher_margin": mean_of(
+            [
+                s["label_miou"] - s["before"]
+                for s in steps
+                if s["label_miou"] is not None and s["before"] is not None
+            ]
+        ),
+    }
+    rounds = [s.get("rounds") or [] for s in steps]
+    if any(len(r) > 1 for r in rounds):  # per round: what relabelling with the adapted net paid
+        out["rounds"] = [
+            {
+                "round": k + 1,
+                "mean_label_miou": mean_of([r[k]["label_miou"] for r in rounds if len(r) > k]),
+                "mean_teacher_margin": mean_of(
+                    [r[k]["teacher_margin"] for r in rounds if len(r) > k]
+                ),
+                "mean_gain": mean_of([r[k]["gain"] for r in rounds if len(r) > k]),
+            }
+            for k in range(max(len(r) for r in rounds))
+        ]
+    trained = [s.get("trained") for s in steps]
+    merged = was_merged(steps)  # then also what the trained weights scored
+    if merged:
+        pairs = zip(trained, steps, strict=True)
+        trained_gains = [t["after"] - s["before"] for t, s in pairs if s["before"] is not None]
+        out["mean_gain_trained"] = mean_of(trained_gains)
+    base = record["baseline"]["source_val"]
+    independent = [s["source_val_after"] for s in steps if s.get("source_val_after") is not None]
+    if independent and base is not None:
+        out["source_val_change"] = mean_of(independent) - base
+        if merged:
+            unmerged = [t["source_val_after"] for t in trained]
+            out["source_val_change_trained"] = mean_of(unmerged) - base
+        adapted = [s.get("source_val_after_adapted_bn") for s in steps]
+        if all(v is not None for v in adapted):
+            out["source_val_change_adapted_bn"] = mean_of(adapted) - base
+    final = record.get("final")
+    if final:
+        out["mean_final"] = mean_of(list(final["scenes"].values()))
+        out["forgetting"] = mean_of(
+            [s["after"] - final["scenes"][s["scene"]] for s in steps[:-1] if s["after"] is not None]
+        )
+        now = final["source_val"]
+        out["source_val_change"] = now - base if base is not None and now is not None else None
+    return out
+
+
+def trained_end(record: dict[str, Any]) -> dict[str, Any] | None:
+    """A merged run (``--merge`` < 1) as its trained weights scored it, before the merge: the
+    same training kept whole; None when the run kept its trained weights. A sequence has no
+    final scores there (each scene went on from the merged network)."""
+    steps = record["steps"]
+    if not was_merged(steps):
+        return None
+    plain = [
+        {**s, **s["trained"], "merge": 1.0, "trained": None, "source_val_after_adapted_bn": None}
+        for s in steps
+    ]
+    out = {k: v for k, v in record.items() if k != "final"} | {"steps": plain}
+    return out | {"summary": summarize(out)}
