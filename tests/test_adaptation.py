@@ -13,8 +13,8 @@ import torch
 
 from conftest import write_coloured_scene
 from mapsam.adaptation.config import AdaptConfig, ReplayConfig
-from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
 from mapsam.adaptation.layout import RECORD_FILE, checkpoint_path
+from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
 from mapsam.adaptation.sequence import adapt_sequence
 from mapsam.cli import main
 from mapsam.data import Scene
