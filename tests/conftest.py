@@ -83,3 +83,46 @@ def tiny_scene(tmp_path):
     root = tmp_path / "scene0000_00"
     frames = write_tiny_scene(root)
     return root, frames
+
+
+ROOM = (np.array([-2.0, -1.2, -1.0]), np.array([2.0, 1.3, 4.0]))
+"""An empty room (an axis-aligned box, metres) for scenes whose depth follows from the poses."""
+
+
+def room_frames(
+    n: int = 6, size: tuple[int, int] = (48, 36), translate: bool = True
+) -> list[Frame]:
+    """n views from inside ``ROOM``, walking sideways and forward while turning (or only
+    turning), with the exact depth of its walls: views whose depth agrees at one scale only."""
+    from scipy.spatial.transform import Rotation
+
+    from mapsam.camera import pixel_rays
+
+    w, h = size
+    K = np.array([[0.8 * w, 0, (w - 1) / 2], [0, 0.8 * w, (h - 1) / 2], [0, 0, 1]])
+    rays = pixel_rays(K, size, np.zeros(1)).reshape(-1, 3)
+    lo, hi = ROOM
+    frames = []
+    for i in range(n):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_euler("y", 4 * i, degrees=True).as_matrix()
+        if translate:
+            pose[:3, 3] = (0.15 * i - 0.4, 0.05 * i, 0.1 * i)
+        d = rays @ pose[:3, :3].T  # world direction of each pixel's ray, per metre of depth
+        with np.errstate(divide="ignore"):
+            t = np.where(d > 0, (hi - pose[:3, 3]) / d, (lo - pose[:3, 3]) / d)
+        depth = np.nanmin(np.where(t > 0, t, np.inf), axis=1).reshape(h, w).astype(np.float32)
+        rgb = np.full((h, w, 3), 128, np.uint8)
+        frames.append(Frame(i, rgb, depth, pose, K, K))
+    return frames
+
+
+def write_room_scene(root: Path, factor: float = 1.0, **kw) -> list[Frame]:
+    """``room_frames`` written with depth ``factor`` times too deep (read at a wrong scale)."""
+    writer = SceneWriter(root, color_ext="png")
+    frames = room_frames(**kw)
+    for f in frames:
+        writer.write(
+            Frame(f.index, f.rgb, f.depth * np.float32(factor), f.pose, f.K_color, f.K_depth)
+        )
+    return frames

@@ -26,7 +26,12 @@ def scene_summary(scene, every: int = 1) -> dict:
     the working size, valid frames)."""
     from mapsam import labels as nyu40
     from mapsam.camera import format_size
-    from mapsam.data.depth_check import depth_statistics, depth_warning, scene_depth_scale
+    from mapsam.data.depth_check import (
+        depth_statistics,
+        depth_warning,
+        measure_scene_depth_scale,
+        scene_depth_scale,
+    )
     from mapsam.data.selection import select_frames
     from mapsam.progress import progress
 
@@ -35,6 +40,8 @@ def scene_summary(scene, every: int = 1) -> dict:
     for i in progress(sel.valid, "GT histogram"):
         hist += np.bincount(scene.read_gt(i).ravel(), minlength=len(hist))
     depth = depth_statistics(scene, sel.frames or scene.frame_ids)
+    measured = measure_scene_depth_scale(scene, sel.frames)
+    scale = scene_depth_scale(scene)
     return {
         "scene": str(scene.root),
         "label_space": scene.label_space,
@@ -50,9 +57,26 @@ def scene_summary(scene, every: int = 1) -> dict:
         "depth_size": format_size(scene.depth_size),
         "working_size": format_size(scene.working_size),
         "depth": depth,
-        "depth_warning": depth_warning(depth, scene_depth_scale(scene)),
+        "depth_scale": {"read_with": scale, "measured": measured},
+        "depth_warning": depth_warning(depth, scale, measured),
         "gt_class_pixels": {nyu40.NAMES[c]: int(hist[c]) for c in np.flatnonzero(hist[1:]) + 1},
     }
+
+
+def scale_line(depth_scale: dict) -> str:
+    """What the views say about the depth units, in one line."""
+    from mapsam.data.depth_check import format_scale
+
+    m, used = depth_scale["measured"], f"{depth_scale['read_with']:g}"
+    if m["units_per_metre"] is None:
+        return f"read with {used} units per metre; the views cannot tell: {m['reason']}"
+    found = format_scale(m["units_per_metre"])
+    low, high = (format_scale(s) for s in m["spread_units_per_metre"])
+    return (
+        f"read with {used} units per metre; the views agree at {found} "
+        f"({low}-{high} about as well; {100 * m['agreeing_share']:.0f}% of the pixels of "
+        f"{m['frame_pairs']} frame pairs agree)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     width = max(len(k) for k in summary)
     for key, value in summary.items():
-        if key not in ("gt_class_pixels", "depth", "depth_warning"):
+        if key not in ("gt_class_pixels", "depth", "depth_scale", "depth_warning"):
             print(f"{key:<{width}}  {value}")
     d = summary["depth"]
     print(f"{'depth':<{width}}  {100 * d['valid_share']:.1f}% valid", end="")
@@ -76,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             end="",
         )
     print()
+    print(f"{'depth_scale':<{width}}  {scale_line(summary['depth_scale'])}")
     if summary["depth_warning"]:
         print(f"warning: {summary['depth_warning']}", file=sys.stderr)
     total = sum(summary["gt_class_pixels"].values()) or 1
