@@ -42,3 +42,12 @@ def test_every_command_registers():
     parser = build_parser("*")
     sub = next(a for a in parser._actions if a.dest == "command")
     assert list(sub.choices) == list(COMMANDS)
+
+
+def test_info_without_gt_prints_no_empty_class_table(tmp_path, capsys):
+    from conftest import write_room_scene
+
+    write_room_scene(tmp_path / "s")
+    assert main(["info", str(tmp_path / "s")]) == 0
+    out = capsys.readouterr().out
+    assert "GT classes" not in out and "none (no frame has GT labels)" in out

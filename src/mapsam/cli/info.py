@@ -103,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'depth_scale':<{width}}  {scale_line(summary['depth_scale'])}")
     if summary["depth_warning"]:
         print(f"warning: {summary['depth_warning']}", file=sys.stderr)
-    total = sum(summary["gt_class_pixels"].values()) or 1
+    if not summary["gt_class_pixels"]:
+        print(f"{'gt_classes':<{width}}  none (no frame has GT labels)")
+        return 0
+    total = sum(summary["gt_class_pixels"].values())
     print("GT classes (share of labelled pixels):")
     ranked = sorted(summary["gt_class_pixels"].items(), key=lambda kv: -kv[1])
     for name, count in ranked:
