@@ -214,20 +214,26 @@ def test_tum_unassociable_stamps_exit_2_naming_the_lists(tmp_path, capsys):
 
 
 # -- any folder -----------------------------------------------------------------------------
-def write_folder(root, n=3, raw_scale=1000.0):
-    """Zero-padded names in their own scheme; depth stored with ``raw_scale`` units per metre."""
+def write_frame_folder(root, colors, depths, poses):
+    """Zero-padded names in their own scheme: rgb/img_00000.png, d/img_00000.png (the uint16
+    values given), traj/00000.txt."""
     from recording_builders import encode
 
+    for sub in ("rgb", "d", "traj"):
+        (root / sub).mkdir(parents=True)
+    for k, (rgb, depth, pose) in enumerate(zip(colors, depths, poses, strict=True)):
+        (root / "rgb" / f"img_{k:05d}.png").write_bytes(encode(rgb, ".png"))
+        (root / "d" / f"img_{k:05d}.png").write_bytes(encode(depth.astype(np.uint16), ".png"))
+        np.savetxt(root / "traj" / f"{k:05d}.txt", pose, fmt="%.17g")
+
+
+def write_folder(root, n=3, raw_scale=1000.0):
+    """Random colour and poses, depth 2 m stored with ``raw_scale`` units per metre."""
     rng = np.random.default_rng(5)
     colors, _ = images(n, size=(64, 48))
     poses = [random_pose(rng) for _ in range(n)]
-    for sub in ("rgb", "d", "traj"):
-        (root / sub).mkdir(parents=True)
-    for k in range(n):
-        (root / "rgb" / f"img_{k:05d}.png").write_bytes(encode(colors[k], ".png"))
-        depth = np.full((48, 64), round(2.0 * raw_scale), np.uint16)
-        (root / "d" / f"img_{k:05d}.png").write_bytes(encode(depth, ".png"))
-        np.savetxt(root / "traj" / f"{k:05d}.txt", poses[k], fmt="%.17g")
+    depths = [np.full((48, 64), round(2.0 * raw_scale), np.uint16) for _ in range(n)]
+    write_frame_folder(root, colors, depths, poses)
     return colors, poses
 
 
@@ -292,3 +298,41 @@ def test_import_refuses_an_existing_scene(tmp_path, capsys):
     assert main([*argv, "--intrinsics", "60 60 31.5 23.5", *FOLDER_ARGS]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (tmp_path / "s" / "keep.txt").read_text() == "mine"
+
+
+def rotate_left(values: np.ndarray, n: int) -> np.ndarray:
+    v = values.astype(np.uint32)
+    return (((v << n) | (v >> (16 - n))) & 0xFFFF).astype(np.uint16)
+
+
+@pytest.mark.parametrize(
+    "decode, encode",
+    [("shift:3", lambda mm: (mm << 3) | 5), ("rotate:3", lambda mm: rotate_left(mm, 3))],
+)
+def test_folder_depth_decoding_and_invalid_value(tmp_path, capsys, decode, encode):
+    colors, _ = images(2, size=(64, 48))
+    _, mm = images(2, size=(64, 48))
+    stored = [encode(d) for d in mm]
+    for d in stored:
+        d[:4] = 65535  # the camera's "no measurement"
+    write_frame_folder(tmp_path / "rec", colors, stored, [np.eye(4)] * 2)
+    argv = [tmp_path / "rec", "--intrinsics", "60 60 31.5 23.5", *FOLDER_ARGS]
+    summary = import_json(
+        capsys, "folder", *argv, "--out", tmp_path / "s", "--depth-decode", decode,
+        "--invalid-depth", 65535,
+    )  # fmt: skip
+    assert summary["depth_decode"] == decode and summary["invalid_depth"] == 65535
+    scene = Scene(tmp_path / "s", size=None)
+    for i in range(2):
+        depth = scene.read_depth_native(i)
+        assert (depth[:4] == 0).all()
+        assert np.array_equal(np.round(depth[4:] * 1000), mm[i][4:])
+
+
+def test_bad_depth_decoding_exits_2_naming_the_flag(tmp_path, capsys):
+    write_folder(tmp_path / "rec")
+    argv = ["import", "folder", str(tmp_path / "rec"), "--out", str(tmp_path / "s")]
+    for bad in ("rotate:16", "twist:3", "shift"):
+        assert main([*argv, "--intrinsics", "60 60 31.5 23.5", "--depth-decode", bad]) == 2
+        assert f"--depth-decode {bad!r}" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()

@@ -19,12 +19,12 @@ from mapsam import labels as nyu40
 from mapsam.camera import check_pose, invert_pose, is_finite_pose
 from mapsam.config import option
 from mapsam.data.frame import Frame
+from mapsam.data.importers.depth import read_raw_depth
 from mapsam.data.importers.source import (
     ImportOptions,
     ImportSource,
     parse_extrinsic,
     parse_intrinsics,
-    read_depth,
 )
 from mapsam.errors import InputError
 from mapsam.io import read_matrix, read_rgb, read_single_channel
@@ -90,7 +90,7 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
         K_depth = parse_intrinsics(opts.depth_intrinsics, "--depth-intrinsics")
     offset = parse_extrinsic(opts.depth_to_color, "--depth-to-color")
     to_color = invert_pose(offset) if offset is not None else None
-    scale = common.scale(1000.0)
+    scale, invalid = common.scale(1000.0), common.invalid()
 
     def load(frame_id: int) -> Frame:
         pose_path = file(opts.pose, frame_id)
@@ -106,7 +106,7 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
         return Frame(
             index=frame_id,
             rgb=read_rgb(file(opts.color, frame_id)),
-            depth=read_depth(file(opts.depth, frame_id), scale),
+            depth=common.depth_metres(read_raw_depth(file(opts.depth, frame_id)), scale, invalid),
             pose=pose,
             K_color=K_color,
             K_depth=K_depth,
@@ -120,6 +120,7 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
         load=load,
         depth_scale=scale,
         depth_to_color=offset,
+        invalid_depth=invalid,
         info={"patterns": {"color": opts.color, "depth": opts.depth, "pose": opts.pose}},
     )
 

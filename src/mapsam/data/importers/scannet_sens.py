@@ -181,7 +181,7 @@ def open_source(src: Path, opts: SensOptions, common: ImportOptions) -> ImportSo
         read_labels, label_count = _label_reader(Path(opts.labels), opts.label_map)
     elif opts.label_map is not None:
         raise InputError("--label-map needs --labels (the label zip)")
-    scale = common.scale(header.depth_shift)
+    scale, invalid = common.scale(header.depth_shift), common.invalid()
 
     def load(frame_id: int) -> Frame:
         start, pose, color_bytes, depth_bytes = records[frame_id]
@@ -214,7 +214,7 @@ def open_source(src: Path, opts: SensOptions, common: ImportOptions) -> ImportSo
         return Frame(
             index=frame_id,
             rgb=rgb,
-            depth=raw.astype(np.float32) / np.float32(scale),
+            depth=common.depth_metres(raw, scale, invalid),
             pose=pose,
             K_color=header.K_color,
             K_depth=header.K_depth,
@@ -228,6 +228,7 @@ def open_source(src: Path, opts: SensOptions, common: ImportOptions) -> ImportSo
         load=load,
         depth_scale=scale,
         depth_to_color=_rig_offset(header, path),
+        invalid_depth=invalid,
         label_space="nyu40" if opts.label_map or not opts.labels else "scannet",
         info={
             "sensor": header.sensor,

@@ -17,12 +17,12 @@ from pathlib import Path
 from mapsam.camera import check_pose, invert_pose, is_finite_pose
 from mapsam.config import option
 from mapsam.data.frame import Frame
+from mapsam.data.importers.depth import read_raw_depth
 from mapsam.data.importers.source import (
     ImportOptions,
     ImportSource,
     parse_extrinsic,
     parse_intrinsics,
-    read_depth,
 )
 from mapsam.errors import InputError
 from mapsam.io import read_matrix, read_rgb
@@ -63,7 +63,7 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
         K_depth = parse_intrinsics(opts.depth_intrinsics, "--depth-intrinsics")
     offset = parse_extrinsic(opts.depth_to_color, "--depth-to-color")
     to_color = invert_pose(offset) if offset is not None else None
-    scale = common.scale(1000.0)
+    scale, invalid = common.scale(1000.0), common.invalid(INVALID_DEPTH)
 
     def load(frame_id: int) -> Frame:
         base = root / f"frame-{stems[frame_id]}"
@@ -74,7 +74,7 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
         return Frame(
             index=frame_id,
             rgb=read_rgb(f"{base}.color.png"),
-            depth=read_depth(Path(f"{base}.depth.png"), scale, invalid=INVALID_DEPTH),
+            depth=common.depth_metres(read_raw_depth(f"{base}.depth.png"), scale, invalid),
             pose=pose @ to_color if to_color is not None else pose,
             K_color=K_color,
             K_depth=K_depth,
@@ -87,6 +87,7 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
         load=load,
         depth_scale=scale,
         depth_to_color=offset,
+        invalid_depth=invalid,
         info={"intrinsics": opts.intrinsics, "depth_intrinsics": opts.depth_intrinsics or None},
     )
 

@@ -20,9 +20,9 @@ import numpy as np
 from mapsam.camera import check_intrinsics, check_pose
 from mapsam.config import option
 from mapsam.data.frame import Frame
+from mapsam.data.importers.depth import parse_decoding, raw_to_metres
 from mapsam.data.scannet import SceneWriter, read_intrinsics
 from mapsam.errors import InputError
-from mapsam.io import read_single_channel
 from mapsam.progress import progress
 
 
@@ -37,6 +37,16 @@ class ImportOptions:
         "raw depth units per metre (0: the format's own: 1000 for millimetres, TUM 5000, "
         "a .sens file's header)",
     )
+    depth_decode: str = option(
+        "none",
+        "how stored depth values hold the units, undone before --depth-scale: none, shift:N "
+        "(value >> N: flags in the low bits) or rotate:N (the 16 bits rotated right by N)",
+    )
+    invalid_depth: int = option(
+        0,
+        "a stored depth value that means no measurement, besides 0 (e.g. 65535; "
+        "0: the format's own, 7-Scenes 65535)",
+    )
     color_ext: Literal["jpg", "png"] = option(
         "jpg", "colour image format: jpg like ScanNet, or png lossless"
     )
@@ -48,10 +58,21 @@ class ImportOptions:
             raise InputError(f"--limit must be >= 0, got {self.limit}")
         if not self.depth_scale >= 0:
             raise InputError(f"--depth-scale must be >= 0, got {self.depth_scale}")
+        parse_decoding(self.depth_decode)
+        if not 0 <= self.invalid_depth <= 65535:
+            raise InputError(f"--invalid-depth must lie in 0..65535, got {self.invalid_depth}")
 
     def scale(self, native: float) -> float:
         """The depth scale to use: the flag's when given, else the format's ``native`` one."""
         return self.depth_scale or native
+
+    def invalid(self, native: int = 0) -> int:
+        """The stored value that means no depth (besides 0): the flag's, else the format's."""
+        return self.invalid_depth or native
+
+    def depth_metres(self, raw: np.ndarray, scale: float, invalid: int) -> np.ndarray:
+        """Stored depth values -> float32 metres as these flags decode them."""
+        return raw_to_metres(raw, scale, self.depth_decode, invalid)
 
 
 @dataclass
@@ -64,6 +85,7 @@ class ImportSource:
     load: Callable[[int], Frame]
     depth_scale: float
     depth_to_color: np.ndarray | None = None
+    invalid_depth: int = 0
     label_space: str = "nyu40"
     info: dict[str, Any] = field(default_factory=dict)
     """Format-specific facts for the summary and ``mapsam.json`` (counts, camera origin...)."""
@@ -99,15 +121,6 @@ def parse_extrinsic(text: str, what: str) -> np.ndarray | None:
     return parse_numbers(text)
 
 
-def read_depth(path: Path, scale: float, invalid: int | None = None) -> np.ndarray:
-    """A uint16 depth PNG as float32 metres; ``invalid`` (e.g. 65535) and 0 mean no depth."""
-    raw = read_single_channel(path, (np.uint16,), "depth (uint16)")
-    depth = raw.astype(np.float32) / np.float32(scale)
-    if invalid is not None:
-        depth[raw == invalid] = 0
-    return depth
-
-
 def scene_exists(out: Path) -> bool:
     return out.exists() and (not out.is_dir() or any(out.iterdir()))
 
@@ -129,6 +142,8 @@ def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> d
         "limit": opts.limit,
         "frames_written": len(ids),
         "depth_scale": source.depth_scale,
+        "depth_decode": opts.depth_decode,
+        "invalid_depth": source.invalid_depth,
         "depth_to_color": None if source.depth_to_color is None else source.depth_to_color.tolist(),
         **source.info,
     }

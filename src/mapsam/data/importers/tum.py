@@ -19,7 +19,8 @@ import numpy as np
 from mapsam.camera import check_pose, is_finite_pose
 from mapsam.config import option
 from mapsam.data.frame import Frame
-from mapsam.data.importers.source import ImportOptions, ImportSource, parse_intrinsics, read_depth
+from mapsam.data.importers.depth import read_raw_depth
+from mapsam.data.importers.source import ImportOptions, ImportSource, parse_intrinsics
 from mapsam.data.rosbag.poses import pose_matrices
 from mapsam.data.rosbag.sync import NS, nearest
 from mapsam.errors import InputError
@@ -104,7 +105,7 @@ def open_source(src: Path, opts: TumOptions, common: ImportOptions) -> ImportSou
             f"{depth_gap.min():.3f} s, pose {pose_gap.min():.3f} s (raise --tolerance?)"
         )
     K, origin = sequence_intrinsics(root, opts.intrinsics)
-    scale = common.scale(DEPTH_FACTOR)
+    scale, invalid = common.scale(DEPTH_FACTOR), common.invalid()
 
     def load(frame_id: int) -> Frame:
         k = keep[frame_id]
@@ -115,7 +116,9 @@ def open_source(src: Path, opts: TumOptions, common: ImportOptions) -> ImportSou
         return Frame(
             index=frame_id,
             rgb=read_rgb(root / rgb_rows[k][0]),
-            depth=read_depth(root / depth_rows[depth_index[k]][0], scale),
+            depth=common.depth_metres(
+                read_raw_depth(root / depth_rows[depth_index[k]][0]), scale, invalid
+            ),
             pose=pose,
             K_color=K,
             K_depth=K,
@@ -127,6 +130,7 @@ def open_source(src: Path, opts: TumOptions, common: ImportOptions) -> ImportSou
         frame_ids=list(range(len(keep))),
         load=load,
         depth_scale=scale,
+        invalid_depth=invalid,
         info={
             "intrinsics": origin,
             "tolerance_s": opts.tolerance,
