@@ -72,13 +72,17 @@ def write_label_zip(path: Path, labels: dict[int, np.ndarray]) -> None:
 
 
 def write_7scenes(
-    root: Path, colors: list[np.ndarray], depths: list[np.ndarray], poses: list[np.ndarray]
+    root: Path,
+    colors: list[np.ndarray],
+    depths: list[np.ndarray],
+    poses: list[np.ndarray],
+    color_ext: str = ".png",
 ) -> None:
-    """frame-XXXXXX.color.png / .depth.png (uint16 mm, 65535 invalid) / .pose.txt."""
+    """frame-XXXXXX.color.png (or .jpg) / .depth.png (uint16 mm, 65535 invalid) / .pose.txt."""
     root.mkdir(parents=True)
     for k, (rgb, depth, pose) in enumerate(zip(colors, depths, poses, strict=True)):
         base = root / f"frame-{k:06d}"
-        Path(f"{base}.color.png").write_bytes(encode(rgb, ".png"))
+        Path(f"{base}.color{color_ext}").write_bytes(encode(rgb, color_ext))
         Path(f"{base}.depth.png").write_bytes(encode(depth.astype(np.uint16), ".png"))
         Path(f"{base}.pose.txt").write_text(
             "\n".join("\t".join(f"{v:.17g}" for v in row) for row in pose) + "\n"

@@ -153,6 +153,19 @@ def test_7scenes_depth_to_colour_offset_turns_depth_poses_into_colour_poses(tmp_
     assert np.array_equal(scene.K_color_native, intrinsics(60, 60, 31.5, 23.5))
 
 
+def test_7scenes_colour_may_be_jpeg_but_one_image_per_frame(tmp_path, capsys):
+    colors, depths = images(2, size=(640, 480))
+    write_7scenes(tmp_path / "seq", colors, depths, [np.eye(4)] * 2, color_ext=".jpg")
+    summary = import_json(capsys, "7scenes", tmp_path / "seq", "--out", tmp_path / "s")
+    assert summary["frames_written"] == 2
+    scene = Scene(tmp_path / "s", size=None)
+    assert np.abs(scene.read_rgb(1).astype(int) - colors[1]).mean() < 3  # JPEG twice
+    extra = tmp_path / "seq" / "frame-000001.color.png"
+    extra.write_bytes((tmp_path / "s" / "color" / "1.jpg").read_bytes())
+    assert main(["import", "7scenes", str(tmp_path / "seq"), "--out", str(tmp_path / "t")]) == 2
+    assert f"{extra}: a second colour image for frame 1" in capsys.readouterr().err
+
+
 def test_7scenes_missing_pose_exits_2_naming_it(tmp_path, capsys):
     colors, depths = images(2)
     write_7scenes(tmp_path / "seq", colors, depths, [np.eye(4)] * 2)

@@ -1,11 +1,11 @@
 """A Microsoft 7-Scenes sequence (``seq-XX/``) as a scene.
 
-Each frame is ``frame-XXXXXX.color.png``, ``frame-XXXXXX.depth.png`` (uint16 millimetres,
-65535 = no measurement) and ``frame-XXXXXX.pose.txt`` (4x4 camera-to-world). The data set ships
-no calibration; its documented values (fx = fy = 585, principal point 320, 240 at 640x480) are
-the default for both cameras. The colour and depth cameras are not registered: when you know
-their offset, ``--depth-to-color`` moves depth into the colour camera (the poses, which are the
-depth camera's, then become the colour camera's).
+Each frame is ``frame-XXXXXX.color.png`` (or ``.color.jpg``), ``frame-XXXXXX.depth.png``
+(uint16 millimetres, 65535 = no measurement) and ``frame-XXXXXX.pose.txt`` (4x4
+camera-to-world). The data set ships no calibration; its documented values (fx = fy = 585,
+principal point 320, 240 at 640x480) are the default for both cameras. The colour and depth
+cameras are not registered: when you know their offset, ``--depth-to-color`` moves depth into
+the colour camera (the poses, which are the depth camera's, then become the colour camera's).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from mapsam.data.importers.source import (
 from mapsam.errors import InputError
 from mapsam.io import read_matrix, read_rgb
 
-HELP = "Microsoft 7-Scenes sequence (frame-XXXXXX.color.png / .depth.png / .pose.txt)"
-FRAME = re.compile(r"frame-(\d+)\.color\.png")
+HELP = "Microsoft 7-Scenes sequence (frame-XXXXXX.color.png or .jpg / .depth.png / .pose.txt)"
+FRAME = re.compile(r"frame-(\d+)\.color\.(png|jpg)")
 INVALID_DEPTH = 65535
 DEFAULT_INTRINSICS = "585 585 320 240"
 
@@ -50,9 +50,18 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
     root = Path(src)
     if not root.is_dir():
         raise InputError(f"{root}: 7-Scenes sequence folder not found")
-    stems = {int(m.group(1)): m.group(1) for p in root.iterdir() if (m := FRAME.fullmatch(p.name))}
+    stems: dict[int, str] = {}
+    colors: dict[int, Path] = {}
+    for path in sorted(root.iterdir()):
+        if m := FRAME.fullmatch(path.name):
+            frame_id = int(m.group(1))
+            if frame_id in colors:
+                raise InputError(f"{path}: a second colour image for frame {frame_id}")
+            stems[frame_id], colors[frame_id] = m.group(1), path
     if not stems:
-        raise InputError(f"{root}: no frame-XXXXXX.color.png files (not a 7-Scenes sequence)")
+        raise InputError(
+            f"{root}: no frame-XXXXXX.color.png or .color.jpg files (not a 7-Scenes sequence)"
+        )
     for stem in stems.values():
         for part in ("depth.png", "pose.txt"):
             if not (root / f"frame-{stem}.{part}").is_file():
@@ -73,7 +82,7 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
             pose = check_pose(pose, str(pose_path))
         return Frame(
             index=frame_id,
-            rgb=read_rgb(f"{base}.color.png"),
+            rgb=read_rgb(colors[frame_id]),
             depth=common.depth_metres(read_raw_depth(f"{base}.depth.png"), scale, invalid),
             pose=pose @ to_color if to_color is not None else pose,
             K_color=K_color,
