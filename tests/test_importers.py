@@ -349,3 +349,29 @@ def test_bad_depth_decoding_exits_2_naming_the_flag(tmp_path, capsys):
         assert main([*argv, "--intrinsics", "60 60 31.5 23.5", "--depth-decode", bad]) == 2
         assert f"--depth-decode {bad!r}" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+def test_folder_labels_mapped_to_nyu40_through_a_table(tmp_path, capsys):
+    from recording_builders import encode
+
+    write_folder(tmp_path / "rec", n=2)
+    (tmp_path / "rec" / "lab").mkdir()
+    raw = np.zeros((48, 64), np.uint16)
+    raw[:, 16:], raw[:, 32:], raw[:, 48:] = 48, 132, 999  # 999: not in the table
+    (tmp_path / "rec" / "lab" / "img_00001.png").write_bytes(encode(raw, ".png"))
+    table = tmp_path / "my-labels.tsv"
+    table.write_text("id\tnyu40id\tname\n0\t15\tshelf\n48\t40\tstems\n132\t23\tbook\n")
+    argv = [tmp_path / "rec", "--intrinsics", "60 60 31.5 23.5", *FOLDER_ARGS]
+    labels = ["--labels", "lab/img_{id}.png", "--label-map", table]
+    import_json(capsys, "folder", *argv, "--out", tmp_path / "s", *labels)
+    scene = Scene(tmp_path / "s", size=None)
+    assert scene.label_space == "nyu40" and scene.read_gt(0) is None
+    gt = scene.read_gt(1)
+    assert (gt[:, :16] == 15).all() and (gt[:, 16:32] == 40).all()
+    assert (gt[:, 32:48] == 23).all() and (gt[:, 48:] == 0).all()
+    out = ["--out", str(tmp_path / "t")]
+    assert main(["import", "folder", *map(str, argv), *out, "--label-map", str(table)]) == 2
+    assert "--label-map needs --labels" in capsys.readouterr().err
+    missing = ["--labels", "lab/img_{id}.png", "--label-map", str(tmp_path / "nope.tsv")]
+    assert main(["import", "folder", *map(str, argv), *out, *missing]) == 2
+    assert f"{tmp_path / 'nope.tsv'}: ScanNet label mapping" in capsys.readouterr().err

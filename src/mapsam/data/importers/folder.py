@@ -4,7 +4,8 @@ A pattern is a path relative to the source folder in which ``{id}`` stands for t
 number, e.g. ``rgb/frame_{id}.png``. Frames are the colour files that match; each needs its
 depth image (uint16, ``--depth-scale`` units per metre, 0 = no measurement) and its pose (a
 4x4 camera-to-world text file, OpenCV axes) under the same number as written (so
-``000042`` finds ``depth/000042.png``). Labels, when a pattern is given, are uint8 NYU40 ids.
+``000042`` finds ``depth/000042.png``). Labels, when a pattern is given, are uint8 NYU40 ids,
+or any ids mapped to NYU40 at import through a table in the form of ScanNet's label map.
 """
 
 from __future__ import annotations
@@ -39,6 +40,12 @@ class FolderOptions:
     depth: str = option("depth/{id}.png", "depth image pattern (uint16)")
     pose: str = option("pose/{id}.txt", "pose pattern (4x4 camera-to-world text)")
     labels: str = option("", "NYU40 label image pattern (uint8; empty: no labels)")
+    label_map: Path | None = option(
+        None,
+        "a table of your label ids -> NYU40 ids (a TSV with columns id and nyu40id, like "
+        "ScanNet's scannetv2-labels.combined.tsv): --labels images then hold your ids (uint8 "
+        "or uint16), stored as NYU40; ids it does not list become unknown",
+    )
     intrinsics: str = option("", "colour camera: fx fy cx cy, 9 numbers (3x3) or a 3x3/4x4 file")
     depth_intrinsics: str = option("", "depth camera, as --intrinsics (empty: the same)")
     depth_to_color: str = option(
@@ -52,6 +59,8 @@ class FolderOptions:
         for pattern in patterns:
             if pattern.count(ID) != 1:
                 raise InputError(f"pattern {pattern!r}: must hold {ID} exactly once")
+        if self.label_map is not None and not self.labels:
+            raise InputError("--label-map needs --labels (the label image pattern)")
 
 
 def match_frames(root: Path, pattern: str) -> dict[int, str]:
@@ -91,6 +100,14 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
     offset = parse_extrinsic(opts.depth_to_color, "--depth-to-color")
     to_color = invert_pose(offset) if offset is not None else None
     scale, invalid = common.scale(1000.0), common.invalid()
+    table = nyu40.load_scannet_mapping(opts.label_map) if opts.label_map else None
+
+    def read_labels(path: Path) -> np.ndarray:
+        if table is None:
+            raw = read_single_channel(path, (np.uint8,), "NYU40 label image")
+            return nyu40.check_label_image(raw, str(path))
+        raw = read_single_channel(path, (np.uint8, np.uint16), "label image")
+        return nyu40.map_raw_labels(raw, table)
 
     def load(frame_id: int) -> Frame:
         pose_path = file(opts.pose, frame_id)
@@ -100,9 +117,7 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
             pose = pose @ to_color if to_color is not None else pose
         gt = None
         if opts.labels and file(opts.labels, frame_id).is_file():
-            path = file(opts.labels, frame_id)
-            raw = read_single_channel(path, (np.uint8,), "NYU40 label image")
-            gt = nyu40.check_label_image(raw, str(path))
+            gt = read_labels(file(opts.labels, frame_id))
         return Frame(
             index=frame_id,
             rgb=read_rgb(file(opts.color, frame_id)),
@@ -121,7 +136,10 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
         depth_scale=scale,
         depth_to_color=offset,
         invalid_depth=invalid,
-        info={"patterns": {"color": opts.color, "depth": opts.depth, "pose": opts.pose}},
+        info={
+            "patterns": {"color": opts.color, "depth": opts.depth, "pose": opts.pose},
+            "label_map": str(opts.label_map) if opts.label_map else None,
+        },
     )
 
 
