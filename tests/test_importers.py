@@ -348,6 +348,8 @@ def test_bad_depth_decoding_exits_2_naming_the_flag(tmp_path, capsys):
     for bad in ("rotate:16", "twist:3", "shift"):
         assert main([*argv, "--intrinsics", "60 60 31.5 23.5", "--depth-decode", bad]) == 2
         assert f"--depth-decode {bad!r}" in capsys.readouterr().err
+    assert main([*argv, "--intrinsics", "60 60 31.5 23.5", "--depth-scale", "mm"]) == 2
+    assert "--depth-scale must be a number >= 0 or auto" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
 
 
@@ -375,3 +377,31 @@ def test_folder_labels_mapped_to_nyu40_through_a_table(tmp_path, capsys):
     missing = ["--labels", "lab/img_{id}.png", "--label-map", str(tmp_path / "nope.tsv")]
     assert main(["import", "folder", *map(str, argv), *out, *missing]) == 2
     assert f"{tmp_path / 'nope.tsv'}: ScanNet label mapping" in capsys.readouterr().err
+
+
+def room_folder(root, translate=True, units_per_metre=5000):
+    """The test room walked through, depth stored at ``units_per_metre``; its intrinsics."""
+    from conftest import room_frames
+
+    frames = room_frames(translate=translate)
+    depths = [np.round(f.depth * units_per_metre) for f in frames]
+    write_frame_folder(root, [f.rgb for f in frames], depths, [f.pose for f in frames])
+    K = frames[0].K_color
+    return frames, f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}"
+
+
+def test_depth_scale_auto_measures_the_units_from_the_poses(tmp_path, capsys):
+    frames, K = room_folder(tmp_path / "rec")
+    argv = [tmp_path / "rec", "--intrinsics", K, *FOLDER_ARGS, "--depth-scale", "auto"]
+    summary = import_json(capsys, "folder", *argv, "--out", tmp_path / "s")
+    assert summary["depth_scale"] == 5000 and summary["depth_warning"] is None
+    assert summary["depth_scale_measured"]["units_per_metre"] == pytest.approx(5000, rel=0.02)
+    scene = Scene(tmp_path / "s", size=None)
+    assert scene.meta["source"]["depth_scale"] == 5000
+    assert np.abs(scene.read_depth_native(2) - frames[2].depth).max() < 1e-3
+    room_folder(tmp_path / "still", translate=False)
+    argv[0] = tmp_path / "still"
+    assert main(["import", "folder", *map(str, argv), "--out", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'still'}: --depth-scale auto cannot measure" in err
+    assert "without translation" in err and not (tmp_path / "t").exists()

@@ -35,6 +35,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         fp.set_defaults(run=run, importer=module)
 
 
+def measured_note(summary: dict) -> str:
+    """', measured 10230' when --depth-scale auto measured the scale."""
+    from mapsam.data.depth_check import format_scale
+
+    measured = summary.get("depth_scale_measured")
+    return f", measured {format_scale(measured['units_per_metre'])}" if measured else ""
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
@@ -49,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     options = from_args(args.importer.OPTIONS, args)
     source = args.importer.open_source(Path(args.src), options, common)
     summary = write_scene(source, args.out, common)
-    warning = check_scene_depth(Scene(args.out, size=None))
+    warning = check_scene_depth(Scene(args.out, size=None), measure=True)
     summary["depth_warning"] = warning
     if args.json:
         print_json({k: v for k, v in summary.items() if k != "frame_stamps_s"})
@@ -57,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{args.out}: wrote {summary['frames_written']} of {summary['frames_in_source']} "
             f"frames from {summary['source']} ({summary['format']}, depth scale "
-            f"{summary['depth_scale']:g} per metre)"
+            f"{summary['depth_scale']:g} per metre{measured_note(summary)})"
         )
         skipped = {k: v for k, v in summary.items() if k.startswith("skipped_") and v}
         if skipped:

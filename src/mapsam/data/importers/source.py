@@ -8,6 +8,7 @@ through) leaves no half scene that a later command would read as a whole one.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 from collections.abc import Callable
@@ -19,11 +20,15 @@ import numpy as np
 
 from mapsam.camera import check_intrinsics, check_pose
 from mapsam.config import option
+from mapsam.data.depth_check import common_scale, measurement_record
+from mapsam.data.depth_scale import DepthView, choose_pairs, measure_depth_factor
 from mapsam.data.frame import Frame
 from mapsam.data.importers.depth import parse_decoding, raw_to_metres
 from mapsam.data.scannet import SceneWriter, read_intrinsics
 from mapsam.errors import InputError
 from mapsam.progress import progress
+
+AUTO = "auto"
 
 
 @dataclass
@@ -32,10 +37,11 @@ class ImportOptions:
 
     every: int = option(1, "take every k-th frame of the recording")
     limit: int = option(0, "write at most this many frames (0: all)")
-    depth_scale: float = option(
-        0.0,
+    depth_scale: str = option(
+        "0",
         "raw depth units per metre (0: the format's own: 1000 for millimetres, TUM 5000, "
-        "a .sens file's header)",
+        "a .sens file's header; auto: the scale at which neighbouring views agree, measured "
+        "from the poses, which must be in metres)",
     )
     depth_decode: str = option(
         "none",
@@ -56,15 +62,23 @@ class ImportOptions:
             raise InputError(f"--every must be >= 1, got {self.every}")
         if self.limit < 0:
             raise InputError(f"--limit must be >= 0, got {self.limit}")
-        if not self.depth_scale >= 0:
-            raise InputError(f"--depth-scale must be >= 0, got {self.depth_scale}")
+        if self.depth_scale != AUTO:
+            try:
+                value = float(self.depth_scale)
+            except ValueError:
+                value = -1.0
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(
+                    f"--depth-scale must be a number >= 0 or auto, got {self.depth_scale!r}"
+                )
         parse_decoding(self.depth_decode)
         if not 0 <= self.invalid_depth <= 65535:
             raise InputError(f"--invalid-depth must lie in 0..65535, got {self.invalid_depth}")
 
     def scale(self, native: float) -> float:
-        """The depth scale to use: the flag's when given, else the format's ``native`` one."""
-        return self.depth_scale or native
+        """The depth scale to read with: the flag's when given, else the format's ``native``
+        one (also for auto, which :func:`write_scene` then corrects by the measurement)."""
+        return native if self.depth_scale == AUTO else float(self.depth_scale) or native
 
     def invalid(self, native: int = 0) -> int:
         """The stored value that means no depth (besides 0): the flag's, else the format's."""
@@ -121,6 +135,35 @@ def parse_extrinsic(text: str, what: str) -> np.ndarray | None:
     return parse_numbers(text)
 
 
+def measure_source_scale(source: ImportSource, ids: list[int]) -> dict[str, Any]:
+    """The depth units per metre at which the recording's views agree, over frame pairs among
+    ``ids`` (:mod:`mapsam.data.depth_scale`), before anything is written."""
+    views: dict[int, DepthView] = {}
+
+    def view(i: int) -> DepthView:
+        if i not in views:
+            frame = source.load(i)
+            views[i] = DepthView.of_frame(
+                frame.depth, frame.K_depth, frame.pose, source.depth_to_color
+            )
+        return views[i]
+
+    pairs = choose_pairs(ids, lambda i: view(i).pose)
+    found = measure_depth_factor([(view(a), view(b)) for a, b in pairs])
+    return measurement_record(found, source.depth_scale)
+
+
+def rescaled(load: Callable[[int], Frame], factor: np.float32) -> Callable[[int], Frame]:
+    """``load`` with its frames' depth multiplied by ``factor``."""
+
+    def load_rescaled(i: int) -> Frame:
+        frame = load(i)
+        frame.depth = frame.depth * factor
+        return frame
+
+    return load_rescaled
+
+
 def scene_exists(out: Path) -> bool:
     return out.exists() and (not out.is_dir() or any(out.iterdir()))
 
@@ -134,6 +177,16 @@ def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> d
     ids = ids[: opts.limit] if opts.limit else ids
     if not ids:
         raise InputError(f"{source.path}: no frames to import")
+    load, scale, measured = source.load, source.depth_scale, None
+    if opts.depth_scale == AUTO:
+        measured = measure_source_scale(source, ids)
+        if measured["units_per_metre"] is None:
+            raise InputError(
+                f"{source.path}: --depth-scale auto cannot measure the depth scale: "
+                f"{measured['reason']}; give the scale as a number"
+            )
+        scale = common_scale(measured["units_per_metre"])
+        load = rescaled(source.load, np.float32(source.depth_scale / scale))
     summary = {
         "format": source.format,
         "source": str(source.path),
@@ -141,7 +194,8 @@ def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> d
         "every": opts.every,
         "limit": opts.limit,
         "frames_written": len(ids),
-        "depth_scale": source.depth_scale,
+        "depth_scale": scale,
+        "depth_scale_measured": measured,
         "depth_decode": opts.depth_decode,
         "invalid_depth": source.invalid_depth,
         "depth_to_color": None if source.depth_to_color is None else source.depth_to_color.tolist(),
@@ -159,7 +213,7 @@ def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> d
             label_space=source.label_space,
         )
         for i in progress(ids, f"import {source.format}"):
-            writer.write(source.load(i))
+            writer.write(load(i))
         if out.is_dir():
             out.rmdir()
         os.replace(staging, out)
