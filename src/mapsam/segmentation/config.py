@@ -37,7 +37,9 @@ class NetworkConfig:
         False, "allow a checkpoint that holds pickled Python objects (only files you trust)"
     )
     batch_size: int = option(
-        8, "frames per forward pass (on a 2-core CPU at 320x240, 4 is fastest per frame)"
+        8,
+        "frames per forward pass (memory grows with it; `mapsam bench segment --no-train "
+        "--batch-size N` times one on your machine)",
     )
     bn_domain: str = option(
         "auto",
