@@ -194,4 +194,5 @@ def measure_depth_factor(pairs: list[tuple[DepthView, DepthView]]) -> ScaleMeasu
             f"the views do not agree at any scale (at best {100 * share:.0f}% of the pixels "
             "match: poses not in metres, or not the depth camera's?)"
         )
+    spread = (min(spread[0], factor), max(spread[1], factor))  # the refined one lies in it
     return ScaleMeasurement(None if reason else factor, reason, len(pairs), points, share, spread)
