@@ -153,6 +153,19 @@ def test_7scenes_depth_to_colour_offset_turns_depth_poses_into_colour_poses(tmp_
     assert np.array_equal(scene.K_color_native, intrinsics(60, 60, 31.5, 23.5))
 
 
+def test_7scenes_colour_may_be_jpeg_but_one_image_per_frame(tmp_path, capsys):
+    colors, depths = images(2, size=(640, 480))
+    write_7scenes(tmp_path / "seq", colors, depths, [np.eye(4)] * 2, color_ext=".jpg")
+    summary = import_json(capsys, "7scenes", tmp_path / "seq", "--out", tmp_path / "s")
+    assert summary["frames_written"] == 2
+    scene = Scene(tmp_path / "s", size=None)
+    assert np.abs(scene.read_rgb(1).astype(int) - colors[1]).mean() < 3  # JPEG twice
+    extra = tmp_path / "seq" / "frame-000001.color.png"
+    extra.write_bytes((tmp_path / "s" / "color" / "1.jpg").read_bytes())
+    assert main(["import", "7scenes", str(tmp_path / "seq"), "--out", str(tmp_path / "t")]) == 2
+    assert f"{extra}: a second colour image for frame 1" in capsys.readouterr().err
+
+
 def test_7scenes_missing_pose_exits_2_naming_it(tmp_path, capsys):
     colors, depths = images(2)
     write_7scenes(tmp_path / "seq", colors, depths, [np.eye(4)] * 2)
@@ -214,20 +227,26 @@ def test_tum_unassociable_stamps_exit_2_naming_the_lists(tmp_path, capsys):
 
 
 # -- any folder -----------------------------------------------------------------------------
-def write_folder(root, n=3, raw_scale=1000.0):
-    """Zero-padded names in their own scheme; depth stored with ``raw_scale`` units per metre."""
+def write_frame_folder(root, colors, depths, poses):
+    """Zero-padded names in their own scheme: rgb/img_00000.png, d/img_00000.png (the uint16
+    values given), traj/00000.txt."""
     from recording_builders import encode
 
+    for sub in ("rgb", "d", "traj"):
+        (root / sub).mkdir(parents=True)
+    for k, (rgb, depth, pose) in enumerate(zip(colors, depths, poses, strict=True)):
+        (root / "rgb" / f"img_{k:05d}.png").write_bytes(encode(rgb, ".png"))
+        (root / "d" / f"img_{k:05d}.png").write_bytes(encode(depth.astype(np.uint16), ".png"))
+        np.savetxt(root / "traj" / f"{k:05d}.txt", pose, fmt="%.17g")
+
+
+def write_folder(root, n=3, raw_scale=1000.0):
+    """Random colour and poses, depth 2 m stored with ``raw_scale`` units per metre."""
     rng = np.random.default_rng(5)
     colors, _ = images(n, size=(64, 48))
     poses = [random_pose(rng) for _ in range(n)]
-    for sub in ("rgb", "d", "traj"):
-        (root / sub).mkdir(parents=True)
-    for k in range(n):
-        (root / "rgb" / f"img_{k:05d}.png").write_bytes(encode(colors[k], ".png"))
-        depth = np.full((48, 64), round(2.0 * raw_scale), np.uint16)
-        (root / "d" / f"img_{k:05d}.png").write_bytes(encode(depth, ".png"))
-        np.savetxt(root / "traj" / f"{k:05d}.txt", poses[k], fmt="%.17g")
+    depths = [np.full((48, 64), round(2.0 * raw_scale), np.uint16) for _ in range(n)]
+    write_frame_folder(root, colors, depths, poses)
     return colors, poses
 
 
@@ -292,3 +311,97 @@ def test_import_refuses_an_existing_scene(tmp_path, capsys):
     assert main([*argv, "--intrinsics", "60 60 31.5 23.5", *FOLDER_ARGS]) == 2
     assert "already exists" in capsys.readouterr().err
     assert (tmp_path / "s" / "keep.txt").read_text() == "mine"
+
+
+def rotate_left(values: np.ndarray, n: int) -> np.ndarray:
+    v = values.astype(np.uint32)
+    return (((v << n) | (v >> (16 - n))) & 0xFFFF).astype(np.uint16)
+
+
+@pytest.mark.parametrize(
+    "decode, encode",
+    [("shift:3", lambda mm: (mm << 3) | 5), ("rotate:3", lambda mm: rotate_left(mm, 3))],
+)
+def test_folder_depth_decoding_and_invalid_value(tmp_path, capsys, decode, encode):
+    colors, _ = images(2, size=(64, 48))
+    _, mm = images(2, size=(64, 48))
+    stored = [encode(d) for d in mm]
+    for d in stored:
+        d[:4] = 65535  # the camera's "no measurement"
+    write_frame_folder(tmp_path / "rec", colors, stored, [np.eye(4)] * 2)
+    argv = [tmp_path / "rec", "--intrinsics", "60 60 31.5 23.5", *FOLDER_ARGS]
+    summary = import_json(
+        capsys, "folder", *argv, "--out", tmp_path / "s", "--depth-decode", decode,
+        "--invalid-depth", 65535,
+    )  # fmt: skip
+    assert summary["depth_decode"] == decode and summary["invalid_depth"] == 65535
+    scene = Scene(tmp_path / "s", size=None)
+    for i in range(2):
+        depth = scene.read_depth_native(i)
+        assert (depth[:4] == 0).all()
+        assert np.array_equal(np.round(depth[4:] * 1000), mm[i][4:])
+
+
+def test_bad_depth_decoding_exits_2_naming_the_flag(tmp_path, capsys):
+    write_folder(tmp_path / "rec")
+    argv = ["import", "folder", str(tmp_path / "rec"), "--out", str(tmp_path / "s")]
+    for bad in ("rotate:16", "twist:3", "shift"):
+        assert main([*argv, "--intrinsics", "60 60 31.5 23.5", "--depth-decode", bad]) == 2
+        assert f"--depth-decode {bad!r}" in capsys.readouterr().err
+    assert main([*argv, "--intrinsics", "60 60 31.5 23.5", "--depth-scale", "mm"]) == 2
+    assert "--depth-scale must be a number >= 0 or auto" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
+
+
+def test_folder_labels_mapped_to_nyu40_through_a_table(tmp_path, capsys):
+    from recording_builders import encode
+
+    write_folder(tmp_path / "rec", n=2)
+    (tmp_path / "rec" / "lab").mkdir()
+    raw = np.zeros((48, 64), np.uint16)
+    raw[:, 16:], raw[:, 32:], raw[:, 48:] = 48, 132, 999  # 999: not in the table
+    (tmp_path / "rec" / "lab" / "img_00001.png").write_bytes(encode(raw, ".png"))
+    table = tmp_path / "my-labels.tsv"
+    table.write_text("id\tnyu40id\tname\n0\t15\tshelf\n48\t40\tstems\n132\t23\tbook\n")
+    argv = [tmp_path / "rec", "--intrinsics", "60 60 31.5 23.5", *FOLDER_ARGS]
+    labels = ["--labels", "lab/img_{id}.png", "--label-map", table]
+    import_json(capsys, "folder", *argv, "--out", tmp_path / "s", *labels)
+    scene = Scene(tmp_path / "s", size=None)
+    assert scene.label_space == "nyu40" and scene.read_gt(0) is None
+    gt = scene.read_gt(1)
+    assert (gt[:, :16] == 15).all() and (gt[:, 16:32] == 40).all()
+    assert (gt[:, 32:48] == 23).all() and (gt[:, 48:] == 0).all()
+    out = ["--out", str(tmp_path / "t")]
+    assert main(["import", "folder", *map(str, argv), *out, "--label-map", str(table)]) == 2
+    assert "--label-map needs --labels" in capsys.readouterr().err
+    missing = ["--labels", "lab/img_{id}.png", "--label-map", str(tmp_path / "nope.tsv")]
+    assert main(["import", "folder", *map(str, argv), *out, *missing]) == 2
+    assert f"{tmp_path / 'nope.tsv'}: ScanNet label mapping" in capsys.readouterr().err
+
+
+def room_folder(root, translate=True, units_per_metre=5000):
+    """The test room walked through, depth stored at ``units_per_metre``; its intrinsics."""
+    from conftest import room_frames
+
+    frames = room_frames(translate=translate)
+    depths = [np.round(f.depth * units_per_metre) for f in frames]
+    write_frame_folder(root, [f.rgb for f in frames], depths, [f.pose for f in frames])
+    K = frames[0].K_color
+    return frames, f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}"
+
+
+def test_depth_scale_auto_measures_the_units_from_the_poses(tmp_path, capsys):
+    frames, K = room_folder(tmp_path / "rec")
+    argv = [tmp_path / "rec", "--intrinsics", K, *FOLDER_ARGS, "--depth-scale", "auto"]
+    summary = import_json(capsys, "folder", *argv, "--out", tmp_path / "s")
+    assert summary["depth_scale"] == 5000 and summary["depth_warning"] is None
+    assert summary["depth_scale_measured"]["units_per_metre"] == pytest.approx(5000, rel=0.02)
+    scene = Scene(tmp_path / "s", size=None)
+    assert scene.meta["source"]["depth_scale"] == 5000
+    assert np.abs(scene.read_depth_native(2) - frames[2].depth).max() < 1e-3
+    room_folder(tmp_path / "still", translate=False)
+    argv[0] = tmp_path / "still"
+    assert main(["import", "folder", *map(str, argv), "--out", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'still'}: --depth-scale auto cannot measure" in err
+    assert "without translation" in err and not (tmp_path / "t").exists()

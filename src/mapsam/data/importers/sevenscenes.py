@@ -1,11 +1,11 @@
 """A Microsoft 7-Scenes sequence (``seq-XX/``) as a scene.
 
-Each frame is ``frame-XXXXXX.color.png``, ``frame-XXXXXX.depth.png`` (uint16 millimetres,
-65535 = no measurement) and ``frame-XXXXXX.pose.txt`` (4x4 camera-to-world). The data set ships
-no calibration; its documented values (fx = fy = 585, principal point 320, 240 at 640x480) are
-the default for both cameras. The colour and depth cameras are not registered: when you know
-their offset, ``--depth-to-color`` moves depth into the colour camera (the poses, which are the
-depth camera's, then become the colour camera's).
+Each frame is ``frame-XXXXXX.color.png`` (or ``.color.jpg``), ``frame-XXXXXX.depth.png``
+(uint16 millimetres, 65535 = no measurement) and ``frame-XXXXXX.pose.txt`` (4x4
+camera-to-world). The data set ships no calibration; its documented values (fx = fy = 585,
+principal point 320, 240 at 640x480) are the default for both cameras. The colour and depth
+cameras are not registered: when you know their offset, ``--depth-to-color`` moves depth into
+the colour camera (the poses, which are the depth camera's, then become the colour camera's).
 """
 
 from __future__ import annotations
@@ -17,18 +17,18 @@ from pathlib import Path
 from mapsam.camera import check_pose, invert_pose, is_finite_pose
 from mapsam.config import option
 from mapsam.data.frame import Frame
+from mapsam.data.importers.depth import read_raw_depth
 from mapsam.data.importers.source import (
     ImportOptions,
     ImportSource,
     parse_extrinsic,
     parse_intrinsics,
-    read_depth,
 )
 from mapsam.errors import InputError
 from mapsam.io import read_matrix, read_rgb
 
-HELP = "Microsoft 7-Scenes sequence (frame-XXXXXX.color.png / .depth.png / .pose.txt)"
-FRAME = re.compile(r"frame-(\d+)\.color\.png")
+HELP = "Microsoft 7-Scenes sequence (frame-XXXXXX.color.png or .jpg / .depth.png / .pose.txt)"
+FRAME = re.compile(r"frame-(\d+)\.color\.(png|jpg)")
 INVALID_DEPTH = 65535
 DEFAULT_INTRINSICS = "585 585 320 240"
 
@@ -50,9 +50,18 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
     root = Path(src)
     if not root.is_dir():
         raise InputError(f"{root}: 7-Scenes sequence folder not found")
-    stems = {int(m.group(1)): m.group(1) for p in root.iterdir() if (m := FRAME.fullmatch(p.name))}
+    stems: dict[int, str] = {}
+    colors: dict[int, Path] = {}
+    for path in sorted(root.iterdir()):
+        if m := FRAME.fullmatch(path.name):
+            frame_id = int(m.group(1))
+            if frame_id in colors:
+                raise InputError(f"{path}: a second colour image for frame {frame_id}")
+            stems[frame_id], colors[frame_id] = m.group(1), path
     if not stems:
-        raise InputError(f"{root}: no frame-XXXXXX.color.png files (not a 7-Scenes sequence)")
+        raise InputError(
+            f"{root}: no frame-XXXXXX.color.png or .color.jpg files (not a 7-Scenes sequence)"
+        )
     for stem in stems.values():
         for part in ("depth.png", "pose.txt"):
             if not (root / f"frame-{stem}.{part}").is_file():
@@ -63,7 +72,7 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
         K_depth = parse_intrinsics(opts.depth_intrinsics, "--depth-intrinsics")
     offset = parse_extrinsic(opts.depth_to_color, "--depth-to-color")
     to_color = invert_pose(offset) if offset is not None else None
-    scale = common.scale(1000.0)
+    scale, invalid = common.scale(1000.0), common.invalid(INVALID_DEPTH)
 
     def load(frame_id: int) -> Frame:
         base = root / f"frame-{stems[frame_id]}"
@@ -73,8 +82,8 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
             pose = check_pose(pose, str(pose_path))
         return Frame(
             index=frame_id,
-            rgb=read_rgb(f"{base}.color.png"),
-            depth=read_depth(Path(f"{base}.depth.png"), scale, invalid=INVALID_DEPTH),
+            rgb=read_rgb(colors[frame_id]),
+            depth=common.depth_metres(read_raw_depth(f"{base}.depth.png"), scale, invalid),
             pose=pose @ to_color if to_color is not None else pose,
             K_color=K_color,
             K_depth=K_depth,
@@ -87,6 +96,7 @@ def open_source(src: Path, opts: SevenScenesOptions, common: ImportOptions) -> I
         load=load,
         depth_scale=scale,
         depth_to_color=offset,
+        invalid_depth=invalid,
         info={"intrinsics": opts.intrinsics, "depth_intrinsics": opts.depth_intrinsics or None},
     )
 
