@@ -28,6 +28,7 @@ COMMANDS = {
     "refine": "mapsam.cli.refine",
     "import": "mapsam.cli.import_scene",
     "import-bag": "mapsam.cli.import_bag",
+    "import-labels": "mapsam.cli.import_labels",
     "run": "mapsam.cli.run",
     "experiment": "mapsam.cli.experiment",
     "report": "mapsam.cli.report",

@@ -3,6 +3,8 @@
 The segment stage of ``mapsam run`` on its own: DIR becomes a label folder
 (:mod:`mapsam.data.label_folder`) plus ``segment.json`` (run record, with the mIoU against GT
 over every frame given where the scene has GT). Flags and defaults are NetworkConfig's.
+``--onnx MODEL --classes MAP`` runs another network exported to ONNX instead (OnnxConfig's
+flags), and writes the same folder, which ``mapsam run --labels-from`` then takes.
 """
 
 from __future__ import annotations
@@ -11,12 +13,12 @@ import argparse
 
 from mapsam.cli.common import add_every_argument, add_scene_arguments, print_json
 
-HELP = "label a scene's frames with DeepLabV3 (PNGs + confidence)"
+HELP = "label a scene's frames with DeepLabV3 or an ONNX network (PNGs + confidence)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
-    from mapsam.segmentation.config import NetworkConfig
+    from mapsam.segmentation.config import NetworkConfig, OnnxConfig
 
     p = sub.add_parser("segment", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
@@ -25,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     add_scene_arguments(p)
     add_arguments(p, NetworkConfig, skip=("labels_from",))
+    add_arguments(p, OnnxConfig)
     p.set_defaults(run=run)
 
 
@@ -44,49 +47,82 @@ def score(scene, frames: list[int], folder) -> dict:
     return {"scored_frames": len(with_gt), "evaluation": result if result["pixels"] else None}
 
 
+def load(args: argparse.Namespace, scene) -> tuple[object, dict]:
+    """The labeler the flags name (DeepLab, or the ONNX network) and what the record says of it."""
+    from mapsam.config import from_args, to_dict
+    from mapsam.errors import InputError
+    from mapsam.segmentation.config import NetworkConfig, OnnxConfig
+
+    onnx = from_args(OnnxConfig, args)
+    if onnx.onnx is None:
+        from mapsam.segmentation.inference import load_labeler
+
+        labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
+        return labeler, {
+            "checkpoint": str(ckpt.path),
+            "backbone": ckpt.backbone,
+            "bn_domain": labeler.domain_for(scene),
+            "device": str(labeler.device),
+            "fp16": labeler.fp16,
+            "batch_size": labeler.batch_size,
+        }
+    if args.checkpoint is not None:
+        raise InputError("give --checkpoint (DeepLab) or --onnx (another network), not both")
+    from mapsam.io import file_sha256
+    from mapsam.segmentation.onnx_labeler import OnnxLabeler
+
+    labeler = OnnxLabeler(onnx)
+    return labeler, {
+        "onnx": str(labeler.path),
+        "onnx_sha256": file_sha256(labeler.path),
+        "onnx_config": to_dict(onnx),
+        "class_map": labeler.class_map,
+        "device": labeler.device,
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from mapsam.camera import format_size
     from mapsam.cli.common import open_scene
-    from mapsam.config import from_args
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
     from mapsam.pipeline.reused_labels import SEGMENT_RECORD
     from mapsam.pipeline.stage_dir import Tally
-    from mapsam.segmentation.config import NetworkConfig
-    from mapsam.segmentation.inference import load_labeler
 
     scene = open_scene(args.scene, args)
-    labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
+    labeler, about = load(args, scene)
     frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
     out = Path(args.out)
     with owned_folder(out, "segment"):
         seconds = stages.segment(scene, frames, out, labeler, Tally())["seconds"]
         summary = {
-            "checkpoint": str(ckpt.path),
-            "backbone": ckpt.backbone,
+            **about,
             "working_size": format_size(scene.working_size),
             "every": args.every,
-            "bn_domain": labeler.domain_for(scene),
             "scene": str(scene.root),
             "frames": len(frames),
             "seconds": seconds,
             "frames_per_second": len(frames) / seconds if seconds > 0 else None,
-            "device": str(labeler.device),
-            "fp16": labeler.fp16,
-            "batch_size": labeler.batch_size,
             **score(scene, frames, out),
         }
         write_json(out / SEGMENT_RECORD, summary)
-    if args.json:
-        print_json(summary)
-        return 0
-    miou = summary["evaluation"]["miou"] if summary["evaluation"] else None
-    print(
+    print_record(
+        summary,
+        args.json,
         f"{summary['frames']} frames -> {out} ({summary['frames_per_second'] or 0:.1f} frames/s"
-        f" on {summary['device']})" + (f"; mIoU vs GT {miou:.1f}" if miou is not None else "")
+        f" on {summary['device']})",
     )
     return 0
+
+
+def print_record(summary: dict, as_json: bool, line: str) -> None:
+    """The record as JSON, or ``line`` and the mIoU against GT where :func:`score` gave one."""
+    if as_json:
+        print_json(summary)
+        return
+    miou = summary["evaluation"]["miou"] if summary["evaluation"] else None
+    print(line + (f"; mIoU vs GT {miou:.1f}" if miou is not None else ""))

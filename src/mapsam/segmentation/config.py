@@ -49,6 +49,43 @@ class NetworkConfig:
 
 
 @dataclass
+class OnnxConfig:
+    """Another network, exported to ONNX, run instead of DeepLab (``mapsam segment --onnx``).
+
+    Each frame, at the working size (or the model's fixed input size), goes in as one image
+    (batch 1) of float32 ``(pixel / input_scale - mean) / std`` per channel, in ``layout``; the
+    output must be class scores of the same layout, one channel per class."""
+
+    onnx: Path | None = option(None, "ONNX segmentation network (needs --classes)")
+    classes: Path | None = option(
+        None,
+        "class map: one 'CHANNEL NYU40' pair a line for every output channel (NYU40 as id or "
+        "name; 0 = unknown), or a JSON object",
+    )
+    layout: Literal["nchw", "nhwc"] = option(
+        "nchw", "input and output layout: nchw (PyTorch's export) or nhwc (TensorFlow's)"
+    )
+    color_order: Literal["rgb", "bgr"] = option("rgb", "channel order of the input image")
+    input_scale: float = option(
+        255.0, "pixel values (0..255) are divided by this first (1: the network takes 0..255)"
+    )
+    mean: list[float] = option(
+        [0.485, 0.456, 0.406], "per-channel mean subtracted after scaling (ImageNet's)"
+    )
+    std: list[float] = option(
+        [0.229, 0.224, 0.225], "per-channel std divided by after the mean (1 1 1: none)"
+    )
+    input_size: Size | None = option(
+        None,
+        "WIDTHxHEIGHT the frame is resized to for the network (default: the model's fixed "
+        "input size, else the working size); scores are resized back to the working size",
+    )
+    scores: Literal["logits", "probabilities"] = option(
+        "logits", "what the output holds; logits get a softmax over the channels"
+    )
+
+
+@dataclass
 class AugmentConfig:
     """Geometric and photometric augmentation of training frames (Liu et al.'s settings)."""
 
