@@ -144,7 +144,7 @@ def _execute_on_ray(
             num_gpus=gpus,
             max_retries=cfg.retries,
             retry_exceptions=False,  # an error of the scene itself would only happen again
-            runtime_env={"env_vars": {"MAPSAM_PROGRESS": "0"}},  # one bar, the driver's
+            runtime_env={"env_vars": {"MAPSAM_PROGRESS": "none"}},  # one bar, the driver's
         )
         job_ref, cwd = ray.put(job), os.getcwd()
         limit = cfg.max_parallel or len(scene_dirs)
