@@ -30,7 +30,9 @@ def scene_dir(tmp_path_factory):
     return root
 
 
-def test_map_then_render_gives_pseudo_labels_close_to_gt(scene_dir, tmp_path, monkeypatch):
+def test_map_then_render_gives_pseudo_labels_close_to_gt(
+    scene_dir, tmp_path, monkeypatch, capsys
+):
     monkeypatch.setenv("MAPSAM_PROGRESS", "0")
     out = tmp_path / "map.npz"
     size = ["--size", "80x60"]
@@ -38,6 +40,11 @@ def test_map_then_render_gives_pseudo_labels_close_to_gt(scene_dir, tmp_path, mo
                  *size]) == 0  # fmt: skip
     record = json.loads(out.with_suffix(".json").read_text())
     assert record["counters"] == {"integrated": 15, "skipped_pose": 1}
+    assert record["end_to_end_seconds"] > record["seconds"]  # saving and the mesh too
+    fps = record["frames_per_second"], record["end_to_end_frames_per_second"]
+    printed = capsys.readouterr().out
+    assert f"integration {record['seconds']:.1f} s ({fps[0]:.1f} frames/s)" in printed
+    assert f"end to end {record['end_to_end_seconds']:.1f} s ({fps[1]:.1f} frames/s)" in printed
     assert out.with_suffix(".ply").stat().st_size > 10_000
     pseudo = tmp_path / "pseudo"
     assert main(["render", str(out), str(scene_dir), "--out", str(pseudo), "--depth", *size]) == 0

@@ -54,6 +54,7 @@ def label_source(text: str, scene):
 
 def run(args: argparse.Namespace) -> int:
     import sys
+    import time
 
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args, to_dict
@@ -65,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.mapping.storage import check_map_target
     from mapsam.pipeline import stages
 
+    start = time.perf_counter()  # end to end: reading the scene, integrating, saving, the mesh
     out = check_map_target(Path(args.out))
     cfg = from_args(MapConfig, args).validate()
     scene = open_scene(args.scene, args)
@@ -84,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         mesh = smap.to_mesh()
         mesh.write_ply(mesh_path)
         faces = len(mesh.faces)
+    frames = len(sel.frames)
+    wall = time.perf_counter() - start
     record = {
         "scene": str(scene.root),
         "labels": args.labels,
@@ -91,11 +95,13 @@ def run(args: argparse.Namespace) -> int:
         "map": str(out),
         "mesh": None if args.no_mesh else str(mesh_path),
         "mesh_faces": faces,
-        "frames": len(sel.frames),
+        "frames": frames,
         "depth_warning": warning,
         "counters": dict(smap.counters),
         "seconds": seconds,
-        "frames_per_second": len(sel.frames) / seconds if seconds else None,
+        "frames_per_second": frames / seconds if seconds else None,
+        "end_to_end_seconds": wall,
+        "end_to_end_frames_per_second": frames / wall,
         "device": str(smap.device),
         "threads": smap.threads,
         "memory": smap.memory_stats(),
@@ -107,7 +113,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         mib = record["memory"]["allocated_bytes"] / 2**20
         print(
-            f"{record['counters'].get('integrated', 0)} frames integrated "
-            f"({seconds:.1f} s), {record['memory']['blocks']} blocks, {mib:.0f} MiB -> {out}"
+            f"{record['counters'].get('integrated', 0)} frames integrated: integration "
+            f"{seconds:.1f} s ({record['frames_per_second'] or 0:.1f} frames/s), end to end "
+            f"{wall:.1f} s ({frames / wall:.1f} frames/s); {record['memory']['blocks']} blocks, "
+            f"{mib:.0f} MiB -> {out}"
         )
     return 0
