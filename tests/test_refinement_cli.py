@@ -78,12 +78,14 @@ def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
     from mapsam.refinement.guard_bench import BACKGROUND, dilate_objects, spread
 
     root, gts = scene
-    args = ["bench", "refine-guard", str(root / "scene"), "--frames", "1", "--size", "160x120",
-            "--guard-shares", "0.25", "--json"]  # fmt: skip
+    args = ["bench", "refine-guard", str(root / "scene"), "--frames", "1", "--guard-shares",
+            "0.25", "--json"]  # fmt: skip
     assert main(args) == 0
     result = json.loads(capsys.readouterr().out)
     per = result["scenes"]["scene"]
-    assert per["frames"] == [0]
+    assert per["frames"] == [0] and result["frames_per_scene"] == {"scene": 1}
+    assert result["size"] == "native" and per["size"] == "160x120"  # the scene's own size
+    assert result["warnings"] == [] and min(per["changed_pixels"].values()) > 0
     for degradation in ("down16", "dilate10"):
         assert set(per[degradation]) == {"degraded", "off", "guard_share=0.25"}
         degraded = per[degradation]["degraded"]
@@ -98,3 +100,24 @@ def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
     np.testing.assert_array_equal(grown[~background], gt[~background])
     assert 0 < (grown != gt).mean() < 0.5
     assert spread(list(range(10)), 3) == [0, 4, 9] and spread([5], 3) == [5]
+
+
+def test_bench_refine_guard_counts_the_frames_it_used_and_warns_of_a_no_op(tmp_path, capsys):
+    writer = SceneWriter(tmp_path / "shelf", color_ext="png")
+    K = np.array([[60.0, 0, 40], [0, 60.0, 30], [0, 0, 1]])
+    rgb, _ = render_shapes((80, 60), seed=1)
+    gt = np.full((60, 80), 15, np.uint8)  # shelves behind a box: no wall, floor or ceiling
+    gt[20:40, 30:50] = 29
+    writer.write(Frame(0, rgb, np.full(gt.shape, 1.0, np.float32), np.eye(4), K, K, gt))
+    args = ["bench", "refine-guard", str(tmp_path / "shelf"), "--frames", "3", "--guard-shares",
+            "--json"]  # fmt: skip
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
+    assert result["frames_requested"] == 3 and result["frames_per_scene"] == {"shelf": 1}
+    assert result["scenes"]["shelf"]["changed_pixels"]["dilate10"] == 0
+    assert result["warnings"] == [
+        "shelf: dilate10 changed no pixel of its 1 frames (no object borders a wall, floor or "
+        "ceiling); its refined-minus-degraded figure measures no repair"
+    ]
+    assert "warning: shelf: dilate10 changed no pixel" in captured.err

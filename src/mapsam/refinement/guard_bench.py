@@ -5,9 +5,13 @@ are nearly right, made from the GT of generated frames in two ways: ``down16`` (
 16x and upsampled back, nearest: blocky borders) and ``dilate10`` (every object grown by 10 px
 over the wall, floor and ceiling, so the background is a real class, not a hole SAM could fill
 for free). For each scene, a few evaluation frames spread over the scene are refined with the
-guard off and at each ``--guard-shares`` value; every figure is given under both ``unknown``
-rules, and the summary says, per setting, the mean refined-minus-degraded and how many scenes
-got worse.
+guard off and at each ``--guard-shares`` value, at the scene's native size unless ``--size``
+says otherwise; every figure is given under both ``unknown`` rules, and the summary says, per
+setting, the mean refined-minus-degraded and how many scenes got worse. The frames come from
+the evaluation split (the first 80% of valid frames), so a scene may give fewer than
+``--frames``: the record counts those used. A degradation that changes no pixel of a scene
+(``dilate10`` where no object borders a wall, floor or ceiling) is warned about, since its
+refined-minus-degraded figure then measures nothing the degradation did.
 
     mapsam generate data/near --domain target-A --scenes 2 --frames 30 --seed 7
     mapsam bench refine-guard data/near/target-A_* --frames 3 --json
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -59,7 +64,12 @@ DEGRADATIONS = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenes", nargs="+", help="scene folders with GT (e.g. mapsam generate)")
     parser.add_argument("--frames", type=int, default=3, help="frames per scene (default: 3)")
-    parser.add_argument("--size", type=parse_size, default=(320, 240), help="working size")
+    parser.add_argument(
+        "--size",
+        type=parse_size,
+        default=None,
+        help="working size WIDTHxHEIGHT (default: each scene's native colour size)",
+    )
     parser.add_argument(
         "--guard-shares",
         type=float,
@@ -98,6 +108,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     settings.update({f"guard_share={g:g}": g for g in args.guard_shares})
     start = time.perf_counter()
     scenes: dict[str, Any] = {}
+    warnings: list[str] = []
     for folder in args.scenes:
         scene = Scene(Path(folder), size=args.size)
         ids = spread(select_frames(scene).evaluation, args.frames)
@@ -105,29 +116,46 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             d: {"degraded": ConfusionMatrix()} | {s: ConfusionMatrix() for s in settings}
             for d in DEGRADATIONS
         }
+        changed = dict.fromkeys(DEGRADATIONS, 0)
         for i in ids:
             gt = scene.read_gt(i)
             predictor = prepare_frame(segmenter, scene.read_rgb(i))
             for name, degrade in DEGRADATIONS.items():
                 degraded = degrade(gt)
+                changed[name] += int((degraded != gt).sum())
                 cms[name]["degraded"].update(degraded, gt)
                 for setting, share in settings.items():
                     cfg = RefineConfig(
                         strategy=args.strategy, preset=args.preset, guard_share=share
                     )
                     cms[name][setting].update(refine(predictor, degraded, cfg).labels, gt)
+        for name in (d for d, n in changed.items() if ids and n == 0):
+            warnings.append(
+                f"{scene.name}: {name} changed no pixel of its {len(ids)} frames"
+                + (
+                    " (no object borders a wall, floor or ceiling)"
+                    if name.startswith("dilate")
+                    else ""
+                )
+                + "; its refined-minus-degraded figure measures no repair"
+            )
+            print(f"warning: {warnings[-1]}", file=sys.stderr)
         scenes[scene.name] = {
             "frames": ids,
+            "size": format_size(scene.working_size),
+            "changed_pixels": changed,
             **{d: {k: _scores(cm) for k, cm in per.items()} for d, per in cms.items()},
         }
     return {
         "backend": segmenter.model_id,
         "strategy": args.strategy,
         "preset": args.preset,
-        "size": format_size(tuple(args.size)),
-        "frames_per_scene": args.frames,
+        "size": format_size(tuple(args.size)) if args.size else "native",
+        "frames_requested": args.frames,
+        "frames_per_scene": {name: len(per["frames"]) for name, per in scenes.items()},
         "scenes": scenes,
         "summary": summarize(scenes, list(settings)),
+        "warnings": warnings,
         "wall_seconds": round(time.perf_counter() - start, 1),
     }
 
