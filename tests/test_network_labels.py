@@ -82,6 +82,12 @@ def test_merged_classes_add_and_background_takes_the_rest():
     assert labels[0, 0] == BOOKS and conf[0, 0] == pytest.approx(0.6)
     labels, conf = fuse_probabilities(probs * 0.5, [BOOKS, BOOKS, BOX], background=SHELVES)
     assert labels[0, 0] == SHELVES and conf[0, 0] == pytest.approx(0.7)  # 1 - (0.15 + 0.15)
+    labels, conf = fuse_probabilities(probs * 0.5, [BOOKS, BOOKS, BOX], SHELVES, threshold=0.3)
+    assert labels[0, 0] == BOOKS and conf[0, 0] == pytest.approx(0.3)  # a detection threshold
+    labels, conf = fuse_probabilities(probs, [BOOKS, BOOKS, SHELVES], background=SHELVES)
+    assert labels[0, 0] == BOOKS  # 0.6 over the background channel's own 0.5
+    labels, conf = fuse_probabilities(probs[::-1], [BOOKS, SHELVES, SHELVES], SHELVES)
+    assert labels[0, 0] == SHELVES and conf[0, 0] == pytest.approx(0.6)
 
 
 def test_arrays_of_logits_and_label_images(scene, tmp_path):

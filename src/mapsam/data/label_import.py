@@ -82,6 +82,11 @@ class LabelImportConfig:
         "NYU40 id or name that gets 1 - the largest class probability (for networks that "
         "score each object alone, without a background class)",
     )
+    background_threshold: float = option(
+        0.5,
+        "with --background: pixels where no class's probability reaches this are background "
+        "(0.5: where 1 - the largest is the most probable; or the network's own threshold)",
+    )
 
     def validate(self) -> LabelImportConfig:
         if self.classes is None:
@@ -95,6 +100,8 @@ class LabelImportConfig:
             raise InputError(f"pattern {pattern!r}: {CLASS} may stand once, in --probabilities")
         if self.background and self.labels:
             raise InputError("--background applies to --probabilities only")
+        if not 0 < self.background_threshold <= 1:
+            raise InputError(f"--background-threshold {self.background_threshold}: not in (0, 1]")
         return self
 
 
@@ -230,7 +237,7 @@ class NetworkFiles:
         scores = resize_scores(scores.astype(np.float32), size)
         if self.cfg.scores == "logits":
             scores = softmax(scores)
-        return fuse_probabilities(scores, nyu_of, self.background)
+        return fuse_probabilities(scores, nyu_of, self.background, self.cfg.background_threshold)
 
 
 def size_checker(scene: Scene) -> Callable[[np.ndarray, Path], None]:
@@ -284,6 +291,7 @@ def import_labels(scene: Scene, ids: list[int], files: NetworkFiles, out: Path) 
         "classes": str(files.map_file),
         "class_map": files.class_map,
         "background": files.background,
+        "background_threshold": files.cfg.background_threshold if files.background else None,
         "confidence": not files.cfg.labels,
         "working_size": format_size(scene.working_size),
         "scene": str(scene.root),

@@ -107,27 +107,39 @@ def softmax(logits: np.ndarray) -> np.ndarray:
 
 
 def fuse_probabilities(
-    probs: np.ndarray, nyu_of: list[int], background: int | None = None
+    probs: np.ndarray,
+    nyu_of: list[int],
+    background: int | None = None,
+    threshold: float = 0.5,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Labels (uint8 NYU40) and confidence (float32) of (C,H,W) class probabilities.
 
-    Classes mapped to one NYU40 id add up (the chance the pixel is any of them, at most 1);
-    with ``background``, that id also gets ``1 - `` the largest probability of the others
-    (networks that score each object alone, with no background channel). The label is the
-    most probable id, its confidence that probability.
+    Classes mapped to one NYU40 id add up (the chance the pixel is any of them, at most 1).
+    The label is the most probable id and its confidence that probability, except with
+    ``background`` (for networks that score each object alone): a pixel where no other id
+    reaches ``threshold`` (0.5: where ``1 -`` the largest probability is the most probable;
+    lower: a network's own detection threshold) is background, with confidence ``1 -`` that
+    largest probability, or the background channel's own when that is higher.
     """
-    ids = sorted(set(nyu_of) | ({background} if background is not None else set()))
+    ids = sorted(set(nyu_of))
     merged = np.zeros((len(ids), *probs.shape[1:]), np.float32)
     for c, nyu in enumerate(nyu_of):
         merged[ids.index(nyu)] += probs[c]
     np.clip(merged, 0, 1, out=merged)
-    if background is not None:
-        others = [k for k, nyu in enumerate(ids) if nyu != background]
-        rest = merged[others].max(0) if others else np.zeros(probs.shape[1:], np.float32)
-        merged[ids.index(background)] = np.maximum(merged[ids.index(background)], 1 - rest)
-    best = merged.argmax(0)
-    labels = np.asarray(ids, np.uint8)[best]
-    return labels, np.take_along_axis(merged, best[None], 0)[0]
+    if background is None:
+        best = merged.argmax(0)
+        labels = np.asarray(ids, np.uint8)[best]
+        return labels, np.take_along_axis(merged, best[None], 0)[0]
+    others = [k for k, nyu in enumerate(ids) if nyu != background]
+    own = merged[ids.index(background)] if background in ids else np.zeros_like(merged[0])
+    if not others:
+        return np.full(own.shape, background, np.uint8), np.maximum(own, 1 - own)
+    best = np.asarray(others)[merged[others].argmax(0)]
+    rest = np.take_along_axis(merged, best[None], 0)[0]
+    is_background = (rest < threshold) | (own > rest)
+    labels = np.where(is_background, background, np.asarray(ids, np.uint8)[best])
+    confidence = np.where(is_background, np.maximum(own, 1 - rest), rest)
+    return labels.astype(np.uint8), confidence.astype(np.float32)
 
 
 def map_label_ids(raw: np.ndarray, table: dict[int, int], where: str) -> np.ndarray:
