@@ -243,9 +243,21 @@ def test_segment_onnx_feeds_a_fixed_input_size_and_resizes_back(scene, tmp_path)
     assert read_labels(tmp_path / "seg", 0).shape == (24, 32)
 
 
-def test_segment_onnx_refuses_an_unmapped_channel(scene, tmp_path, capsys):
+@pytest.mark.parametrize(
+    "classes, flags, message",
+    [
+        ("0 wall\n1 floor\n2 books\n", [], "m.onnx output: 4 channels, but"),
+        (ONNX_CLASSES, ["--mean", "0.5"], "--mean: give 3 numbers"),
+        (ONNX_CLASSES, ["--checkpoint", "ck.pt"], "--checkpoint (DeepLab) or --onnx"),
+        ("wall wall\n", [], "onnx.txt: class 'wall' is not a number"),
+    ],
+)
+def test_segment_onnx_refuses_what_it_cannot_map_or_feed(
+    scene, tmp_path, capsys, classes, flags, message
+):
     conv_model(tmp_path / "m.onnx")
-    write_class_map(tmp_path / "onnx.txt", "0 wall\n1 floor\n2 books\n")
-    assert segment_onnx(tmp_path) == 2
+    write_class_map(tmp_path / "onnx.txt", classes)
+    assert segment_onnx(tmp_path, *flags) == 2
     err = capsys.readouterr().err
-    assert "m.onnx output: 4 channels, but" in err and "onnx.txt maps no channel 3" in err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "seg").exists()

@@ -72,6 +72,8 @@ def load(args: argparse.Namespace, scene) -> tuple[object, dict]:
     from mapsam.segmentation.onnx_labeler import OnnxLabeler
 
     labeler = OnnxLabeler(onnx)
+    if scene.frame_ids:  # one frame first: an output the class map cannot map fails before DIR
+        labeler.predict(scene.read_rgb(scene.frame_ids[0]))
     return labeler, {
         "onnx": str(labeler.path),
         "onnx_sha256": file_sha256(labeler.path),

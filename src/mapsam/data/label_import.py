@@ -152,13 +152,12 @@ class NetworkFiles:
         self.background = nyu40_id(cfg.background, "--background") if cfg.background else None
         self.pattern = cfg.probabilities or cfg.labels
         self.per_class = CLASS in self.pattern
+        self.ids = id_table(self.class_map, str(self.map_file)) if cfg.labels else {}
         if self.per_class:
             self._check_classes()
             self.digits = {c: self._match(self.pattern.replace(CLASS, c)) for c in self.class_map}
         else:
             self.digits = {"": self._match(self.pattern)}
-            if cfg.labels:
-                self.ids = id_table(self.class_map, str(self.map_file))
 
     def _match(self, pattern: str) -> dict[int, str]:
         found = match_frames(self.root, pattern)
