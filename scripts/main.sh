@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on a fresh machine: set up, generate a small synthetic target set, run the whole
-# pipeline with the committed source model and the thesis' default preset, write the report.
-# Re-running reuses everything already computed (the run folder is a cache).
+# pipeline with the committed source model and the thesis' default preset, adapt the model to
+# each scene on the labels it made (the default recipe), write the report with both.
+# Re-running reuses everything already computed (the run and adapt folders are caches).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -17,5 +18,7 @@ done
 "$MAPSAM" info "$OUT/data/target-A_0000"
 "$MAPSAM" run "$OUT"/data/target-A_0000 "$OUT"/data/target-B_0000 --checkpoint "$CKPT" \
     --voxel 0.05 --strategy calc --preset erd+nWm+Ns --every 3 --out "$OUT/run"
-"$MAPSAM" report "$OUT/run"
+"$MAPSAM" adapt "$OUT"/data/target-A_0000 "$OUT"/data/target-B_0000 --checkpoint "$CKPT" \
+    --labels-from "$OUT/run" --out "$OUT/adapt"
+"$MAPSAM" report "$OUT/run" --adapt "$OUT/adapt"
 echo "Done. Open $OUT/run/report.html (summary: $OUT/run/report.md)."

@@ -218,10 +218,23 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     ]  # fmt: skip
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "target_0: 8 frames + 1 replay, val mIoU" in out and "mean val mIoU" in out
+    assert "recipe bn-domain: --mode independent --bn domain --train-params bn --merge 1" in out
+    assert "target_0: 8 frames + 0 replay, val mIoU" in out and "mean val mIoU" in out
     assert (tmp_path / "run" / "adapt.png").read_bytes()[:4] == b"\x89PNG"
     record = json.loads((tmp_path / "run" / RECORD_FILE).read_text())
-    assert record["config"]["train"]["lr"] == 1e-5, "the published fine-tuning rate by default"
+    assert record["recipe"] == "bn-domain" and record["config"]["train_params"] == "bn"
+    assert record["config"]["augment"]["crop"] == 0.5 and record["config"]["replay"]["mix"] == 0
+    # The pipeline run's report gains the adaptation section: table, figure, frames side by side.
+    pipeline = tmp_path / "pipeline_run"
+    pipeline.mkdir()
+    write_json(pipeline / "metrics.json", {"scenes": {}})
+    write_json(pipeline / "config.json", {"scenes": []})
+    assert main(["report", str(pipeline), "--adapt", str(tmp_path / "run")]) == 0
+    page = (pipeline / "report.html").read_text()
+    assert "<h2>Adaptation</h2>" in page and "Recipe bn-domain" in page
+    md = (pipeline / "report.md").read_text()
+    assert "## Adaptation" in md and "| target_0 |" in md and "| target_1 |" in md
+    assert (pipeline / "adaptation_examples.png").read_bytes()[:4] == b"\x89PNG"
     assert (
         main(
             [
