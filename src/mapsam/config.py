@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
 from mapsam.camera import format_size, parse_size
+from mapsam.errors import InputError
 
 C = TypeVar("C")
 
@@ -163,3 +165,22 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         else convert(getattr(cfg, f.name))
         for f in dataclasses.fields(cfg)
     }
+
+
+DEVICE_NAME = re.compile(r"auto|cpu|cuda(:\d+)?")
+MAX_SEED = 2**32 - 1
+"""numpy's legacy seed takes 32 bits, so every larger seed would alias a smaller one."""
+
+
+def check_device_name(name: str, what: str = "device") -> str:
+    """``name`` unless it is not a device mapsam runs on (checked before any work starts)."""
+    if not isinstance(name, str) or not DEVICE_NAME.fullmatch(name):
+        raise InputError(f"{what} {name!r}: not a device; use auto, cpu, cuda or cuda:N")
+    return name
+
+
+def check_seed(seed: int, what: str = "seed") -> int:
+    """``seed`` unless it is not an integer in 0..2**32-1 (the seeds numpy accepts)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise InputError(f"{what} {seed!r}: must be an integer in 0..{MAX_SEED}")
+    return seed

@@ -12,6 +12,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
+from mapsam.config import check_device_name
 from mapsam.errors import InputError
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -19,6 +20,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 def pick_device(name: str = "auto") -> torch.device:
     """'auto' -> cuda if available else cpu; 'cpu', 'cuda', 'cuda:1' are taken as given."""
+    check_device_name(name)
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(name)

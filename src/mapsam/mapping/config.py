@@ -57,8 +57,12 @@ class MapConfig:
     def validate(self) -> MapConfig:
         """Raise InputError for settings the map cannot work with; return self."""
         r = self.block_resolution
+        depth_range = self.max_depth - self.min_depth
         checks = [
-            (self.voxel_size > 0, f"voxel_size must be positive, got {self.voxel_size}"),
+            (
+                math.isfinite(self.voxel_size) and self.voxel_size > 0,
+                f"voxel_size must be a positive number of metres, got {self.voxel_size}",
+            ),
             (r >= 2 and r & (r - 1) == 0 and r <= 32, f"block_resolution {r}: power of 2, 2..32"),
             (
                 0 < self.truncation_voxels <= r / 2,
@@ -67,8 +71,15 @@ class MapConfig:
             ),
             (self.max_weight > 0, f"max_weight must be positive, got {self.max_weight}"),
             (
-                0 < self.min_depth < self.max_depth,
-                f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}",
+                0 < self.min_depth < self.max_depth < math.inf,
+                f"need 0 < min_depth < max_depth < inf, got {self.min_depth}, {self.max_depth}",
+            ),
+            (
+                # a band wider than every depth measured has no free space in front of a surface
+                not math.isfinite(depth_range) or self.truncation <= depth_range,
+                f"voxel_size {self.voxel_size} m is too large: its truncation band "
+                f"(truncation_voxels x voxel_size = {self.truncation:g} m) is wider than the depth "
+                f"range min_depth..max_depth ({depth_range:g} m)",
             ),
             (
                 0.5 < self.measurement_probability < 1,

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from mapsam.config import option
+from mapsam.config import check_seed, option
 from mapsam.data.scene_config import SceneConfig
+from mapsam.errors import InputError
 from mapsam.evaluation.config import EvalConfig
 from mapsam.mapping.config import MapConfig, RenderConfig
 from mapsam.refinement.backends import SegmenterConfig
@@ -20,6 +21,15 @@ class FramesConfig(SceneConfig):
     every: int = option(1, "render, refine and evaluate every k-th frame (quick sweeps)")
     integrate_every: int = option(1, "integrate every k-th frame into the map (Kimera: 10)")
 
+    def validate(self) -> FramesConfig:
+        """Raise InputError unless both strides are positive (0 has no frames, a negative
+        stride would walk the scene backwards)."""
+        for name in ("every", "integrate_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"{name} must be an integer >= 1, got {value!r}")
+        return self
+
 
 @dataclass
 class RunConfig:
@@ -31,3 +41,13 @@ class RunConfig:
     sam: SegmenterConfig = field(default_factory=SegmenterConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     seed: int = option(0, "seed of every random choice")
+
+    def validate(self) -> RunConfig:
+        """Raise InputError for any setting the run cannot work with; called before the run
+        touches its folder, so that a refused run changes nothing."""
+        self.frames.validate()
+        self.network.validate()
+        self.map.validate()
+        self.sam.validate()
+        check_seed(self.seed)
+        return self

@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Literal
 
 from mapsam.camera import Size
-from mapsam.config import option
+from mapsam.config import check_device_name, option
+from mapsam.errors import InputError
 
 BACKBONES = ("efficientnet_lite0", "mobilenet_v3_large", "resnet101")
 DEFAULT_BACKBONE = "efficientnet_lite0"
@@ -46,6 +47,13 @@ class NetworkConfig:
     )
     fp16: bool = option(False, "half precision inference (CUDA only)")
     device: str = option("auto", "torch device: auto (CUDA when present), cpu, cuda, cuda:1")
+
+    def validate(self) -> NetworkConfig:
+        """Raise InputError for a device or batch size no network runs with."""
+        check_device_name(self.device)
+        if self.batch_size < 1:
+            raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
+        return self
 
 
 @dataclass
