@@ -74,8 +74,14 @@ def check_pose(pose: np.ndarray, what: str = "pose") -> np.ndarray:
         raise InputError(f"{what}: pose holds inf or NaN")
     rot = pose[:3, :3]
     err = np.abs(rot.T @ rot - np.eye(3)).max()
-    if err > RIGID_TOLERANCE or np.linalg.det(rot) < 0:
+    if err > RIGID_TOLERANCE:
         raise InputError(f"{what}: rotation is not orthonormal (|R^T R - I| = {err:.2e})")
+    det = np.linalg.det(rot)
+    if det < 0:
+        raise InputError(
+            f"{what}: rotation is a reflection (determinant {det:.3g}, a rotation has +1): a "
+            "mirrored pose, as from a left-handed frame convention"
+        )
     if np.abs(pose[3] - (0, 0, 0, 1)).max() > RIGID_TOLERANCE:
         raise InputError(f"{what}: last row must be 0 0 0 1, got {pose[3].tolist()}")
     return pose

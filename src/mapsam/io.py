@@ -116,10 +116,50 @@ def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95) -> 
         tmp.write_bytes(buf.tobytes())
 
 
+PNG_END = b"IEND\xaeB`\x82"
+JPEG_END = b"\xff\xd9"
+TAIL_BYTES = 64
+"""A JPEG's end-of-image marker may be followed by a few bytes of padding."""
+
+
+def check_image_end(path: Path, tail: bytes) -> None:
+    """InputError when an image file ends before its format's end marker (a copy or a download
+    cut short): decoders fill the missing rows with grey and say nothing."""
+    suffix = path.suffix.lower()
+    if suffix in (".jpg", ".jpeg") and JPEG_END not in tail[-TAIL_BYTES:]:
+        raise InputError(f"{path}: truncated JPEG (no end-of-image marker): the file is cut short")
+    if suffix == ".png" and not tail.endswith(PNG_END):
+        raise InputError(f"{path}: truncated PNG (no IEND chunk): the file is cut short")
+
+
+def image_file_size(path: str | Path) -> tuple[int, int]:
+    """Width and height from an image file's header, once the file is known to be whole; no
+    decoding, so that every frame of a scene can be checked before any work."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: file not found")
+    with path.open("rb") as f:
+        end = f.seek(0, os.SEEK_END)
+        f.seek(max(0, end - TAIL_BYTES))
+        tail = f.read()
+    if end == 0:
+        raise InputError(f"{path}: not a readable image (empty file)")
+    check_image_end(path, tail)
+    try:
+        with Image.open(path) as image:
+            return image.size
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise InputError(f"{path}: not a readable image ({e})") from None
+
+
 def _read(path: Path, flags: int) -> np.ndarray:
     if not path.is_file():
         raise InputError(f"{path}: file not found")
     data = np.fromfile(path, dtype=np.uint8)
+    if data.size:
+        check_image_end(path, data[-TAIL_BYTES:].tobytes())
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
         raise InputError(f"{path}: not a readable image (empty or corrupt)")

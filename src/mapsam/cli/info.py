@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from mapsam.cli.common import add_scene_arguments, print_json
+from mapsam.cli.common import add_every_argument, add_scene_arguments, print_json
 
 HELP = "summarise a ScanNet-layout scene (frames, poses, sizes, depth statistics, GT)"
 
@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
     add_scene_arguments(p)
-    p.add_argument("--every", type=int, default=1, help="take every k-th frame (default: 1)")
+    add_every_argument(p, "take")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
@@ -57,8 +57,14 @@ def scene_summary(scene, every: int = 1) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.data.scannet import Scene
+    from mapsam.data.selection import require_frames, select_frames
+    from mapsam.errors import InputError
 
     scene = Scene(args.scene, size=args.size, label_map=args.label_map)
+    try:  # the checks run makes before any work: what it refuses, info does not pass
+        scene.check_files(require_frames(scene, select_frames(scene, read_gt=False)).frames)
+    except InputError as e:
+        raise InputError(f"{e} (run, map and the other commands refuse this scene)") from None
     summary = scene_summary(scene, every=args.every)
     if args.json:
         print_json(summary)

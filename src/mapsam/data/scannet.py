@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from mapsam.camera import (
 from mapsam.data.frame import Frame
 from mapsam.errors import InputError
 from mapsam.io import (
+    image_file_size,
     read_json,
     read_matrix,
     read_numbers,
@@ -85,6 +86,14 @@ def read_intrinsics(path: Path, what: str) -> np.ndarray:
     return check_intrinsics(values.reshape(side, side), str(path))
 
 
+def _check_size(found: Size, expected: Size, path: Path, what: str) -> None:
+    if tuple(found) != tuple(expected):
+        raise InputError(
+            f"{path}: {what} is {found[0]}x{found[1]}, "
+            f"but this scene's {what} is {expected[0]}x{expected[1]}"
+        )
+
+
 class Scene:
     """A lazily read ScanNet-layout scene: ``len()``, indexing by position, iteration.
 
@@ -117,6 +126,12 @@ class Scene:
         self.meta: dict[str, Any] = (
             read_json(meta_path, "scene metadata") if meta_path.exists() else {}
         )
+        if self.meta.get("complete") is False:
+            raise InputError(
+                f"{self.root}: an incomplete scene ({meta_path.name} says complete: false): the "
+                f"command writing it stopped after {len(self.frame_ids)} frames; generate it "
+                "again with --overwrite"
+            )
         self.label_space: str = self.meta.get("label_space", "scannet")
         if self.label_space not in LABEL_SPACES:
             raise InputError(
@@ -218,11 +233,21 @@ class Scene:
         return read_single_channel(path, (np.uint16,), "depth (uint16 millimetres)")
 
     def _check_size(self, image: np.ndarray, expected: Size, path: Path, what: str) -> None:
-        if (image.shape[1], image.shape[0]) != expected:
-            raise InputError(
-                f"{path}: {what} is {image.shape[1]}x{image.shape[0]}, "
-                f"but this scene's {what} is {expected[0]}x{expected[1]}"
-            )
+        _check_size((image.shape[1], image.shape[0]), expected, path, what)
+
+    def check_files(self, frame_ids: Iterable[int]) -> None:
+        """Raise InputError for what would stop a command part-way: intrinsics or extrinsics
+        that are missing, not finite or for images of another size, and colour or depth images
+        of ``frame_ids`` that are empty, cut short or of another size than the first frame's.
+        Reads only file headers and tails (about 0.1 ms a file), so that ``run`` and ``info``
+        can check every frame before any work."""
+        _ = self.K_color_native, self.K_depth_native, self.depth_to_color
+        for i in frame_ids:
+            for path, size, what in (
+                (self.color_path(i), self.color_size, "colour image"),
+                (self.depth_path(i), self.depth_size, "depth"),
+            ):
+                _check_size(image_file_size(path), size, path, what)
 
     def color_path(self, frame_id: int) -> Path:
         return self._color_files.get(frame_id) or self.root / COLOR_DIR / f"{frame_id}.jpg"
