@@ -58,14 +58,22 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args, to_dict
     from mapsam.data.depth_check import check_scene_depth
+    from mapsam.data.fingerprint import scene_id
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.device import pick_device
     from mapsam.io import remove_stale_temporaries, write_json
     from mapsam.mapping import MapConfig, SemanticMap
-    from mapsam.mapping.storage import check_map_target
+    from mapsam.mapping.storage import (
+        RECORD_KIND,
+        check_map_target,
+        file_stamp,
+        mesh_and_record,
+        recorded_mesh,
+    )
     from mapsam.pipeline import stages
 
-    out = check_map_target(Path(args.out))
+    out = check_map_target(Path(args.out), mesh=not args.no_mesh)
+    old_mesh = recorded_mesh(out)  # the mesh of the map this one replaces
     cfg = from_args(MapConfig, args).validate()
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
@@ -77,20 +85,26 @@ def run(args: argparse.Namespace) -> int:
     remove_stale_temporaries(out.parent, recursive=False)
     seconds = stages.integrate(scene, sel.frames, labels, smap)["seconds"]
     smap.counters["skipped_pose"] += len(sel.skipped_pose)
+    smap.scene_id = scene_id(scene)
     smap.save(out)
-    mesh_path = out.with_suffix(".ply")
+    mesh_path, record_path = mesh_and_record(out)
     faces = None
     if not args.no_mesh:
         mesh = smap.to_mesh()
         mesh.write_ply(mesh_path)
         faces = len(mesh.faces)
+    elif old_mesh is not None:
+        old_mesh.unlink()  # the old map's mesh, which no longer shows this map
     record = {
+        "record": RECORD_KIND,
         "scene": str(scene.root),
         "labels": args.labels,
         "every": args.every,
         "map": str(out),
         "mesh": None if args.no_mesh else str(mesh_path),
+        "mesh_stamp": None if args.no_mesh else file_stamp(mesh_path),
         "mesh_faces": faces,
+        "scene_id": smap.scene_id,
         "frames": len(sel.frames),
         "depth_warning": warning,
         "counters": dict(smap.counters),
@@ -101,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         "memory": smap.memory_stats(),
         "config": to_dict(cfg),
     }
-    write_json(out.with_suffix(".json"), record)
+    write_json(record_path, record)
     if args.json:
         print_json(record)
     else:

@@ -1,5 +1,8 @@
 """``mapsam render MAP SCENE --out DIR``: ray-cast pseudo-labels for a scene's frames.
 
+MAP must have been built from SCENE (the map records the scene's id; ``--other-scene`` renders
+it into another scene all the same).
+
 The render stage of ``mapsam run`` on its own. Writes, per selected frame with a pose,
 ``DIR/<frame_id>.png`` (uint8 NYU40 argmax of the fused distribution, 0 where no labelled
 surface is hit) and ``DIR/confidence/<frame_id>.png`` (uint8, the label's posterior times 255,
@@ -27,9 +30,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", help="scene folder (ScanNet layout) whose poses are rendered")
     p.add_argument("--out", required=True, help="output folder for <frame_id>.png pseudo-labels")
     p.add_argument("--depth", action="store_true", help="also write rendered depth (uint16 mm)")
+    p.add_argument(
+        "--other-scene",
+        action="store_true",
+        help="render a map into a scene other than the one it was built from (refused without)",
+    )
     add_map_stage_arguments(p, "render")
     add_arguments(p, RenderConfig)
     p.set_defaults(run=run)
+
+
+def check_map_scene(map_path: str, map_scene: str | None, scene, other_scene: bool) -> None:
+    """Refuse to render a map into a scene it was not built from (its poses would cast rays
+    through another room) unless ``other_scene``; a map from before maps kept their scene's id
+    gets a notice."""
+    import sys
+
+    from mapsam.data.fingerprint import scene_id
+    from mapsam.errors import InputError
+
+    here = scene_id(scene)
+    if map_scene is None:
+        print(f"notice: {map_path}: the map does not record its scene (an older mapsam made "
+              f"it): not checked against {scene.root}", file=sys.stderr)  # fmt: skip
+    elif map_scene != here and not other_scene:
+        raise InputError(
+            f"{map_path}: built from scene {map_scene}, not {scene.root} ({here}); give "
+            "--other-scene to render it into this scene all the same"
+        )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
 
     smap = SemanticMap.load(args.map, pick_device(args.device), threads=args.map_threads)
     scene = open_scene(args.scene, args)
+    check_map_scene(args.map, smap.scene_id, scene, args.other_scene)
     out = Path(args.out)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
     render_cfg = from_args(RenderConfig, args)

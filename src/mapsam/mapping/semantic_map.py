@@ -70,6 +70,9 @@ class SemanticMap:
         self.grid = BlockGrid(cfg.block_resolution, fields, self.device, initial_blocks)
         self.counters: Counter[str] = Counter()
         """frames integrated / skipped (non-finite pose, no usable depth)."""
+        self.scene_id: str | None = None
+        """The id of the scene it is built from (:func:`mapsam.data.fingerprint.scene_id`), saved
+        with it, so that rendering it into another scene can be refused."""
         self._render_cache: RenderCache | None = None
 
     # -- integration --------------------------------------------------------------------

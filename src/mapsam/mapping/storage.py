@@ -24,19 +24,74 @@ FORMAT = "mapsam-semantic-map/1"
 SUFFIX = ".npz"
 
 
-def check_map_target(path: Path) -> Path:
+RECORD_KIND = "mapsam map record"
+"""The ``record`` of the .json that ``mapsam map`` writes beside a map."""
+
+
+def mesh_and_record(path: Path) -> tuple[Path, Path]:
+    """The mesh (.ply) and the run record (.json) that ``mapsam map`` writes beside ``path``."""
+    return path.with_suffix(".ply"), path.with_suffix(".json")
+
+
+def file_stamp(path: Path) -> dict[str, int]:
+    """Size and modification time: what tells a file mapsam wrote from one put in its place."""
+    st = path.stat()
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _map_record(path: Path) -> dict | None:
+    """The record beside the map ``path`` when mapsam wrote it, else None."""
+    _, record_path = mesh_and_record(path)
+    try:
+        record = json.loads(record_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict):
+        return None
+    older = {"map", "mesh", "config", "counters"} <= record.keys()  # before RECORD_KIND
+    return record if record.get("record") == RECORD_KIND or older else None
+
+
+def recorded_mesh(path: Path) -> Path | None:
+    """The mesh beside the map ``path`` when it is the one the last ``mapsam map`` wrote there
+    (its record names it, with the size and time it had), else None."""
+    mesh, _ = mesh_and_record(path)
+    record = _map_record(path)
+    if record is None or not mesh.is_file() or not record.get("mesh"):
+        return None
+    if Path(record["mesh"]).name != mesh.name:
+        return None
+    stamp = record.get("mesh_stamp")
+    return mesh if stamp is None or stamp == file_stamp(mesh) else None
+
+
+def check_map_target(path: Path, mesh: bool = True) -> Path:
     """``path`` if a map may be written there: it ends in .npz (the mesh and the record go
-    beside it as .ply and .json, so any other name would have them overwrite the map), and it
-    is not a folder or a file that is not a mapsam map."""
+    beside it as .ply and .json, so any other name would have them overwrite the map), it is
+    not a folder or a file that is not a mapsam map, and the record and (with ``mesh``) the
+    mesh beside it are absent or the ones ``mapsam map`` wrote: a user's room.json or room.ply
+    is never replaced."""
+    mesh_path, record_path = mesh_and_record(path)
     if path.suffix != SUFFIX:
         raise InputError(
             f"{path}: the map file must end in {SUFFIX} (its mesh and record are written beside "
-            f"it as {path.with_suffix('.ply').name} and {path.with_suffix('.json').name})"
+            f"it as {mesh_path.name} and {record_path.name})"
         )
     if path.is_dir():
         raise InputError(f"{path}: is a folder; give the map file to write")
     if path.exists():
         load_meta(path)  # raises unless it is a map mapsam wrote, which may be replaced
+    theirs = []
+    if record_path.exists() and _map_record(path) is None:
+        theirs.append(record_path)
+    if mesh and mesh_path.exists() and recorded_mesh(path) is None:
+        theirs.append(mesh_path)
+    if theirs:
+        names = " and ".join(str(p) for p in theirs)
+        raise InputError(
+            f"{names}: not written by mapsam map for {path.name} (no record of it), so not "
+            "replaced: move it away or choose another --out"
+        )
     return path
 
 
@@ -49,6 +104,7 @@ def save_map(smap: SemanticMap, path: str | Path) -> None:
         "format": FORMAT,
         "config": to_dict(smap.config),
         "counters": dict(smap.counters),
+        "scene_id": smap.scene_id,
         "index_origin": origin,
         "index_dims": dims,
     }
@@ -112,4 +168,5 @@ def load_map(path: str | Path, device: str | torch.device = "cpu", threads: int 
     box = (meta.get("index_origin", [0, 0, 0]), meta.get("index_dims", [0, 0, 0]))
     grid.restore(coords, data, box)
     smap.counters.update(meta.get("counters", {}))
+    smap.scene_id = meta.get("scene_id")
     return smap
