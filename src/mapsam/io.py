@@ -8,6 +8,7 @@ file that a resumed run would trust.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
@@ -44,10 +45,21 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO)
+"""OSErrors of writing a file's data (a full disk, a quota, ...): the file is not replaced."""
+NOTHING_LOST = (
+    "nothing was lost: every file is written to a temporary file and renamed over the old one "
+    "only when complete, so the files already there are whole; free space and run the command "
+    "again, it resumes"
+)
+
+
 def output_error(path: Path, e: OSError) -> InputError:
     """An OSError of writing as an InputError that names the path and says what is wrong."""
     if isinstance(e, NotADirectoryError | FileExistsError):
         return InputError(f"{path}: cannot write here: a file stands where a folder is expected")
+    if e.errno in WRITE_ERRNOS:
+        return InputError(f"{path}: could not be written ({e.strerror or e}); {NOTHING_LOST}")
     return InputError(f"{path}: cannot write here ({e.strerror or e})")
 
 
@@ -74,7 +86,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise output_error(path, e) from None
     os.close(fd)
     try:
-        yield Path(tmp)
+        try:
+            yield Path(tmp)
+        except OSError as e:
+            if e.errno not in WRITE_ERRNOS:
+                raise
+            raise output_error(path, e) from None  # a full disk: say which file, and that ...
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs are ordinary files
         try:
             os.replace(tmp, path)

@@ -28,6 +28,8 @@ from mapsam.io import make_dirs, output_error, read_json, remove_stale_temporari
 
 MARKER_FILE = ".mapsam.json"
 LOCK_FILE = ".mapsam.lock"
+ADOPTABLE_KINDS = ("run", "adapt")
+"""Kinds whose commands take ``--adopt`` (older mapsam versions made such folders unmarked)."""
 
 
 def _now() -> str:
@@ -41,11 +43,15 @@ def _is_json_object(path: Path) -> bool:
         return False
 
 
+ADOPT_HINT = "a folder an older mapsam made (no marker yet) is taken over with --adopt"
+
+
 def claim(folder: str | Path, kind: str, legacy_record: str | None = None) -> dict[str, Any]:
     """Make ``folder`` (or take it over) as a mapsam ``kind`` folder; returns its marker.
 
-    Refuses a file, a folder of another kind, and a non-empty folder without the marker, unless
-    it holds ``legacy_record`` (the record file of a folder an older mapsam made, no marker yet).
+    Refuses a file, a folder of another kind, and a non-empty folder without the marker.
+    ``legacy_record`` is given only when the user asked to adopt such a folder (``--adopt``):
+    it is then taken over if it holds that record file, which an older mapsam wrote.
     """
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
@@ -60,13 +66,18 @@ def claim(folder: str | Path, kind: str, legacy_record: str | None = None) -> di
             )
         return record
     if folder.is_dir() and any(folder.iterdir()):
-        if legacy_record is None or not _is_json_object(folder / legacy_record):
+        if legacy_record is None:
             raise InputError(
                 f"{folder}: not empty and not a mapsam {kind} folder (no {MARKER_FILE}); mapsam "
                 "does not write over files it did not make: choose a new or empty folder"
+                + (f"; {ADOPT_HINT}" if kind in ADOPTABLE_KINDS else "")
             )
-        print(f"notice: {folder}: taken over as a {kind} folder (made by an older mapsam)",
-              file=sys.stderr)  # fmt: skip
+        if not _is_json_object(folder / legacy_record):
+            raise InputError(
+                f"{folder}: --adopt takes over only a folder an older mapsam made, and this one "
+                f"holds no {legacy_record}; choose a new or empty folder"
+            )
+        print(f"notice: {folder}: adopted as a {kind} folder (--adopt)", file=sys.stderr)
     make_dirs(folder)
     record = {"kind": kind, "id": uuid.uuid4().hex, "created": _now()}
     write_json(marker, record)
@@ -141,12 +152,25 @@ def owned_folder(
     folder: str | Path, kind: str, legacy_record: str | None = None
 ) -> Iterator[dict[str, Any]]:
     """Claim ``folder`` (see :func:`claim`), lock it, and clear temporary files a killed run
-    left in it; yields the marker. The lock is released when the block ends."""
+    left in it; yields the marker. The lock is released when the block ends. A folder this
+    call made is removed again when the block fails before writing anything into it, so a
+    refused command leaves no marker-only folder behind."""
+    folder = Path(folder)
+    made = [p for p in (folder, *folder.parents) if not p.exists()]  # deepest first
+    fresh = bool(made) or (folder.is_dir() and not any(folder.iterdir()))
     claim(folder, kind, legacy_record)
     lock = FolderLock(folder).acquire()
     try:
-        marker = claim(folder, kind, legacy_record)  # again, now that no one else writes
+        marker = claim(folder, kind)  # read again, now that no one else writes
         remove_stale_temporaries(folder)
         yield marker
+    except BaseException:
+        lock.release()
+        if fresh and {p.name for p in folder.iterdir()} <= {MARKER_FILE}:
+            (folder / MARKER_FILE).unlink(missing_ok=True)
+            for made_here in made:
+                with contextlib.suppress(OSError):  # another process wrote into it meanwhile
+                    made_here.rmdir()
+        raise
     finally:
         lock.release()

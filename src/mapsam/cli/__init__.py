@@ -15,6 +15,7 @@ import sys
 
 from mapsam import __version__
 from mapsam.errors import InputError, ScenesFailed
+from mapsam.io import NOTHING_LOST, WRITE_ERRNOS
 
 COMMANDS = {
     "info": "mapsam.cli.info",
@@ -37,6 +38,10 @@ COMMANDS = {
 }
 """Command name -> module, in the order ``mapsam --help`` lists them."""
 
+ADOPTING = ("run", "experiment", "adapt")
+"""Commands whose output folder an older mapsam may have made without a marker: they take
+``--adopt`` (see :func:`mapsam.output_folder.claim`)."""
+
 
 def command_of(argv: list[str]) -> str | None:
     """The subcommand named on the command line (the top level takes no option values)."""
@@ -55,6 +60,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         module = importlib.import_module(module_name)
         if command in (name, "*"):
             module.register(sub)
+            if name in ADOPTING:
+                sub.choices[name].add_argument(
+                    "--adopt",
+                    action="store_true",
+                    help="take over an --out folder an older mapsam made (no .mapsam.json yet); "
+                    "without it, a non-empty folder without the marker is refused",
+                )
         else:
             sub.add_parser(name, help=module.HELP)
     return parser
@@ -67,6 +79,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.run(args) or 0)
     except InputError as e:
         print(f"mapsam {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if e.errno not in WRITE_ERRNOS:
+            raise
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"mapsam {args.command}: error: {where}{e.strerror or e}; {NOTHING_LOST}",
+              file=sys.stderr)  # fmt: skip
         return 2
     except ScenesFailed as e:
         print(f"mapsam {args.command}: error: {e}", file=sys.stderr)

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         )
 
     out = Path(args.out)
-    with owned_folder(out, ADAPT_KIND, legacy_record=METRICS_FILE):
+    with owned_folder(out, ADAPT_KIND, legacy_record=METRICS_FILE if args.adopt else None):
         result = adapt_sequence(
             args.scenes,
             args.checkpoint,

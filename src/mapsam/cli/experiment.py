@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
         from_args(RunConfig, args),
         from_args(ExperimentConfig, args),
         from_args(ExecutorConfig, args),
+        adopt=args.adopt,
     )
     html_path, md_path = write_report(args.out)
     print(f"report: {html_path} (and {md_path})")

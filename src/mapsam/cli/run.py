@@ -64,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
         if warning:
             print(f"warning: {scene.root}: {warning}", file=sys.stderr)
     executor = from_args(ExecutorConfig, args)
-    result = run_pipeline([Path(s) for s in args.scenes], Path(args.out), cfg, executor)
+    result = run_pipeline(
+        [Path(s) for s in args.scenes], Path(args.out), cfg, executor, adopt=args.adopt
+    )
     print_summary(result)
     print(f"run folder: {args.out} (metrics.json, config.json)")
     return 0

@@ -25,7 +25,7 @@ from mapsam.output_folder import owned_folder
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.executor import ExecutorConfig, execute
 from mapsam.pipeline.layout import RUN_KIND
-from mapsam.pipeline.run import Models, RunJob, check_scenes, run_scene
+from mapsam.pipeline.run import Models, RunJob, check_scenes, load_models, run_scene
 from mapsam.progress import progress
 
 EXPERIMENT_FILE = "experiment.json"
@@ -130,9 +130,9 @@ class ExperimentJob(RunJob):
         scene = Scene(scene_dir, size=self.cfg.frames.size, label_map=self.cfg.frames.label_map)
         cache = EmbeddingCache(max_items=2 * len(scene) + 2)
         per_cell = {}
-        for cell in progress(self.plan, f"{scene.name}: cells", unit="cell"):
+        for k, cell in enumerate(progress(self.plan, f"{scene.name}: cells", unit="cell")):
             cfg = cell_config(self.cfg, cell, scene)
-            m = run_scene(scene.root, self.run_root, cfg, models, cache)
+            m = run_scene(scene.root, self.run_root, cfg, models, cache, notices=k == 0)
             m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
             per_cell[cell.name] = m
         return per_cell, time.perf_counter() - start
@@ -144,16 +144,17 @@ def run_experiment(
     base: RunConfig,
     exp: ExperimentConfig,
     executor: ExecutorConfig | None = None,
+    adopt: bool = False,
 ) -> dict[str, Any]:
-    """Every cell on every scene; writes ``RUN/experiment.json`` (and updates it per scene)."""
+    """Every cell on every scene; writes ``RUN/experiment.json`` (and updates it per scene).
+    Settings and scenes are checked before the folder is touched; ``adopt`` as in
+    :func:`~mapsam.pipeline.run.run_pipeline`."""
     executor = (executor or ExecutorConfig()).validate()
+    base.validate()
     scenes = check_scenes([Path(d) for d in scene_dirs], base)
     run_root = Path(run_root)
     plan = cells(exp)
     job = ExperimentJob(run_root, base, plan)
-    models = job.load_models()  # a bad path fails here, before any work (under Ray too)
-    if executor.executor == "ray":
-        models = None  # the workers load their own: free this copy (and its GPU memory)
     result: dict[str, Any] = {
         "scene_dirs": {s.name: str(s.root) for s in scenes},
         "config": to_dict(base),
@@ -183,6 +184,7 @@ def run_experiment(
         result["seconds"] = {scenes[k].name: done[k][1] for k in order}
         write_json(run_root / EXPERIMENT_FILE, result)
 
-    with owned_folder(run_root, RUN_KIND, legacy_record=EXPERIMENT_FILE):
+    with owned_folder(run_root, RUN_KIND, legacy_record=EXPERIMENT_FILE if adopt else None):
+        models = load_models(job, executor)
         execute(job, [s.root for s in scenes], executor, models, record)
     return result

@@ -26,7 +26,7 @@ from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.executor import ExecutorConfig, execute
 from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE, RUN_KIND, SceneRun
 from mapsam.pipeline.reused_labels import reused_labels
-from mapsam.pipeline.stage_dir import StageDir, params_key
+from mapsam.pipeline.stage_dir import StageDir, check_stage_folder, params_key
 from mapsam.refinement.config import preset_string
 
 
@@ -52,24 +52,50 @@ class Models:
 
 
 def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
-    """The scenes, read before any work: missing, empty or untracked scenes stop the run, and
-    folder names (which name their outputs) must be unique."""
+    """The scenes, read before any work: missing, empty or untracked scenes and bad files
+    (:meth:`~mapsam.data.scannet.Scene.check_files`) stop the run, and folder names (which name
+    their outputs) must be unique."""
     names = [Path(d).name for d in scene_dirs]
     if len(set(names)) != len(names):
         raise InputError(f"scene folder names must be unique within a run, got {names}")
     scenes = [Scene(d, size=cfg.frames.size, label_map=cfg.frames.label_map) for d in scene_dirs]
     for scene in scenes:
-        require_frames(scene, select_frames(scene, read_gt=False))
+        scene.check_files(require_frames(scene, select_frames(scene, read_gt=False)).frames)
     return scenes
 
 
+def sam_input_size(cfg: RunConfig, scene: Scene) -> tuple[int, int]:
+    """The size SAM sees a scene's frames at: ``--sam-size``, else the working size."""
+    return tuple(cfg.refine.sam_size) if cfg.refine.sam_size else scene.working_size
+
+
+def check_stage_folders(run_root: Path, scenes: list[Scene], cfg: RunConfig) -> None:
+    """Refuse, before the run folder is touched, a stage folder of this run that holds files
+    mapsam did not write (see :func:`~mapsam.pipeline.stage_dir.check_stage_folder`)."""
+    voxel, rc = cfg.map.voxel_size, cfg.refine
+    for scene in scenes:
+        out = SceneRun(run_root, scene.name)
+        folders = [out.map(voxel), out.pseudo(voxel)]
+        folders.append(out.refined(voxel, rc, sam_input_size(cfg, scene), rc.options()))
+        if cfg.network.labels_from is None:
+            folders.append(out.deeplab)
+        for folder in folders:
+            check_stage_folder(folder)
+
+
 def run_scene(
-    scene_dir: Path, run_root: Path, cfg: RunConfig, models: Models, cache=None
+    scene_dir: Path,
+    run_root: Path,
+    cfg: RunConfig,
+    models: Models,
+    cache=None,
+    notices: bool = True,
 ) -> dict[str, Any]:
     """All stages on one scene; returns (and writes) its metrics and timings.
 
     ``cache`` (an EmbeddingCache) lets several configurations of one scene share SAM's image
-    embeddings; by default each call keeps its own.
+    embeddings; by default each call keeps its own. ``notices=False`` keeps quiet what an
+    earlier call on the scene said already (an experiment's later cells).
     """
     from mapsam.refinement import EmbeddingCache
 
@@ -129,6 +155,7 @@ def run_scene(
                 timings["integrate"] = mapped.summary
             else:
                 smap = SemanticMap(cfg.map, device)
+                smap.scene_id = scene_id(scene, fingerprint)
                 summary = stages.integrate(scene, integrate_ids, seg.path, smap)
                 smap.save(mapped.path / stages.MAP_FILE)
                 smap.to_mesh().write_ply(mapped.path / stages.MESH_FILE)
@@ -155,7 +182,7 @@ def run_scene(
 
     rc = cfg.refine
     options = rc.options()  # the preset, parsed once for every frame and record
-    sam_size = tuple(rc.sam_size) if rc.sam_size else scene.working_size
+    sam_size = sam_input_size(cfg, scene)
     rgb_scene = scene if sam_size == scene.working_size else Scene(scene_dir, size=None)
     refined_dir = out.refined(voxel, rc, sam_size, options)
     refined = StageDir(
@@ -204,7 +231,10 @@ def run_scene(
         )
     else:
         metrics["evaluation"] = None
-        print(f"notice: {scene.name} has no frames with GT: evaluation skipped", file=sys.stderr)
+        if notices:
+            print(
+                f"notice: {scene.name} has no frames with GT: evaluation skipped", file=sys.stderr
+            )
     write_json(out.metrics, metrics)
     return metrics
 
@@ -278,21 +308,35 @@ class RunJob:
         return run_scene(Path(scene_dir), self.run_root, self.cfg, models)
 
 
+def load_models(job: Any, executor: ExecutorConfig) -> Any:
+    """``job``'s models, loaded here once the folder is locked (so that a second command on it
+    is refused at once) and before any work (so that a bad path fails first, under Ray too);
+    None under Ray, whose workers load their own."""
+    models = job.load_models()
+    return None if executor.executor == "ray" else models
+
+
 def run_pipeline(
-    scene_dirs: list[Path], run_root: Path, cfg: RunConfig, executor: ExecutorConfig | None = None
+    scene_dirs: list[Path],
+    run_root: Path,
+    cfg: RunConfig,
+    executor: ExecutorConfig | None = None,
+    adopt: bool = False,
 ) -> dict[str, Any]:
     """Run every scene; writes ``RUN/config.json`` first and ``RUN/metrics.json`` last.
 
-    The run folder is owned and locked (:mod:`mapsam.output_folder`) while the run writes;
-    ``executor`` says where the scenes run (default: here, one after another)."""
+    Every setting, scene and stage folder is checked before the run folder is touched. The run
+    folder is owned and locked (:mod:`mapsam.output_folder`; ``adopt``: take over an unmarked
+    one an older mapsam made) while the run writes; ``executor`` says where the scenes run
+    (default: here, one after another)."""
     executor = (executor or ExecutorConfig()).validate()
-    check_scenes([Path(d) for d in scene_dirs], cfg)
-    job = RunJob(Path(run_root), cfg)
-    models = job.load_models()  # a bad path fails here, before any work (under Ray too)
-    if executor.executor == "ray":
-        models = None  # the workers load their own: free this copy (and its GPU memory)
+    cfg.validate()
     run_root = Path(run_root)
-    with owned_folder(run_root, RUN_KIND, legacy_record=CONFIG_FILE):
+    scenes = check_scenes([Path(d) for d in scene_dirs], cfg)
+    check_stage_folders(run_root, scenes, cfg)
+    job = RunJob(run_root, cfg)
+    with owned_folder(run_root, RUN_KIND, legacy_record=CONFIG_FILE if adopt else None):
+        models = load_models(job, executor)
         start_record(run_root, {"scenes": [str(d) for d in scene_dirs], **to_dict(cfg)})
         start = time.perf_counter()
         per_scene = execute(job, [Path(d) for d in scene_dirs], executor, models)

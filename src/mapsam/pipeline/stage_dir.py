@@ -22,6 +22,7 @@ from typing import Any, Protocol
 
 from mapsam.errors import InputError
 from mapsam.io import make_dirs, read_json, write_json
+from mapsam.output_folder import LOCK_FILE, MARKER_FILE
 
 STAGE_FILE = "stage.json"
 FLUSH_SECONDS = 1.0
@@ -33,6 +34,23 @@ def is_complete(folder: str | Path, key: str) -> bool:
     f = Path(folder) / STAGE_FILE
     rec = read_json(f, "stage record") if f.exists() else None
     return rec is not None and rec.get("key") == key and bool(rec.get("complete"))
+
+
+def check_stage_folder(folder: str | Path) -> None:
+    """Refuse a stage folder that holds files but no ``stage.json``: mapsam did not write
+    them, and does not replace them (an owned folder's marker and lock do not count: a command's
+    output folder, such as ``mapsam refine``'s, may be its stage folder)."""
+    folder = Path(folder)
+    own = (MARKER_FILE, LOCK_FILE)
+    if (
+        not (folder / STAGE_FILE).exists()
+        and folder.is_dir()
+        and any(p.name not in own for p in folder.iterdir())
+    ):
+        raise InputError(
+            f"{folder}: holds files but no {STAGE_FILE}, so mapsam did not write them and "
+            "will not replace them; move them out of the run folder"
+        )
 
 
 def params_key(params: dict[str, Any]) -> str:
@@ -127,11 +145,8 @@ class StageDir:
             self._state = rec
             self._done, self._written = set(rec.get("done", [])), set(rec.get("written", []))
             return bool(rec.get("complete"))
-        if rec is None and self.path.is_dir() and any(self.path.iterdir()):
-            raise InputError(
-                f"{self.path}: holds files but no {STAGE_FILE}, so mapsam did not write them and "
-                "will not replace them; move them out of the run folder"
-            )
+        if rec is None:
+            check_stage_folder(self.path)
         make_dirs(self.path)
         old = rec or {}
         self._done, self._written = set(), set(old.get("written", [])) | set(old.get("done", []))
