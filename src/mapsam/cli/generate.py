@@ -26,22 +26,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--overwrite",
         action="store_true",
         help="replace scenes generated earlier in OUT_DIR whole (default: refuse a non-empty "
-        "scene folder)",
+        "scene folder; a scene holding files the generator did not write is always refused)",
     )
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from mapsam.config import from_args, to_dict
+    from mapsam.config import from_args
     from mapsam.data.synthetic.generate import generate_scenes
     from mapsam.data.synthetic.settings import GenerateConfig
-    from mapsam.io import write_json
 
     cfg = from_args(GenerateConfig, args)
     paths = generate_scenes(cfg, args.out_dir, workers=args.workers, overwrite=args.overwrite)
-    write_json(Path(args.out_dir) / "generate.json", to_dict(cfg))
     for p in paths:
         print(p)
     return 0

@@ -10,7 +10,6 @@ Three random streams come from the seed, so that the sensor noise never changes 
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,8 +18,18 @@ import numpy as np
 
 from mapsam import labels as nyu40
 from mapsam.camera import Size, format_size, parse_size
+from mapsam.config import check_seed, to_dict
 from mapsam.data.frame import Frame
-from mapsam.data.scannet import SceneWriter
+from mapsam.data.scannet import (
+    COLOR_DIR,
+    DEPTH_DIR,
+    INTRINSIC_COLOR,
+    INTRINSIC_DEPTH,
+    LABEL_DIR,
+    META_FILE,
+    POSE_DIR,
+    SceneWriter,
+)
 from mapsam.data.synthetic.furniture import Kit
 from mapsam.data.synthetic.materials import MaterialLibrary
 from mapsam.data.synthetic.mesh import SceneMesh
@@ -38,12 +47,15 @@ from mapsam.data.synthetic.style import (
 )
 from mapsam.data.synthetic.trajectory import TrajectoryConfig, make_trajectory
 from mapsam.errors import InputError
-from mapsam.io import make_dirs, read_json, write_json
+from mapsam.io import make_dirs, read_json, remove_stale_temporaries, write_json
 from mapsam.progress import progress
 
 GENERATOR_VERSION = "1.1"
 """Bumped whenever the same recipe would give different bytes."""
 RECIPE_FILE = "recipe.json"
+PREVIEW_FILE = "preview.png"
+RUN_RECORD = "generate.json"
+"""``OUT_DIR/generate.json``: the settings of the ``mapsam generate`` run that wrote OUT_DIR."""
 GENERATOR = "mapsam.data.synthetic"
 MIN_SIDE, MAX_SIDE = 16, 4096
 ROOM_WEIGHTS = {
@@ -90,26 +102,79 @@ def _check_inputs(frames: int, color_size, depth_size) -> tuple[Size, Size]:
     return sizes[0], sizes[1]
 
 
-def check_target(out: Path, overwrite: bool = False) -> None:
+def generated_files(out: Path, recipe: dict[str, Any]) -> set[Path]:
+    """Every file the generator writes for ``recipe`` in the scene folder ``out``."""
+    frames, ext = int(recipe.get("frames", 0)), recipe.get("color_ext", "jpg")
+    files = {out / RECIPE_FILE, out / META_FILE, out / PREVIEW_FILE}
+    files |= {out / INTRINSIC_COLOR, out / INTRINSIC_DEPTH}
+    for i in range(frames):
+        files |= {out / COLOR_DIR / f"{i}.{ext}", out / DEPTH_DIR / f"{i}.png"}
+        files |= {out / POSE_DIR / f"{i}.txt", out / LABEL_DIR / f"{i}.png"}
+    return files
+
+
+def check_target(out: Path, overwrite: bool = False) -> set[Path]:
     """A scene goes only into a new or empty folder, or, with ``overwrite``, over a scene this
-    generator made, which is then replaced whole: an older scene's frames never mix with the
-    new ones, and nothing the generator did not make is deleted."""
+    generator made that holds only the files it wrote, which it returns (the caller deletes
+    them): an older scene's frames never mix with the new ones, and nothing the generator did
+    not write is deleted."""
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: is a file; a scene is a folder")
     if not out.is_dir() or not any(out.iterdir()):
-        return
+        return set()
     if not overwrite:
         raise InputError(
             f"{out}: already holds files; choose a new folder, or give --overwrite to replace "
             "the generated scene there whole"
         )
-    recipe = out / RECIPE_FILE
-    made_here = recipe.is_file() and read_json(recipe, "scene recipe").get("generator") == GENERATOR
-    if not made_here:
+    recipe_path = out / RECIPE_FILE
+    recipe = read_json(recipe_path, "scene recipe") if recipe_path.is_file() else {}
+    if not isinstance(recipe, dict) or recipe.get("generator") != GENERATOR:
         raise InputError(
             f"{out}: not a scene this generator made (no {RECIPE_FILE} of {GENERATOR}); "
             "--overwrite does not delete it: remove it yourself or choose another folder"
         )
+    remove_stale_temporaries(out)
+    ours = generated_files(out, recipe)
+    present = {p for p in out.rglob("*") if not p.is_dir()}
+    foreign = sorted(str(p.relative_to(out)) for p in present - ours)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (
+            f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+        )
+        raise InputError(
+            f"{out}: holds files the generator did not write ({shown}); --overwrite deletes only "
+            "its own: move them out first"
+        )
+    return present
+
+
+def replace_scene(out: Path, files: set[Path]) -> None:
+    """Delete a generated scene's ``files`` (see :func:`check_target`) and the folders they
+    leave empty."""
+    for f in files:
+        f.unlink(missing_ok=True)
+    for folder in sorted({f.parent for f in files}, key=lambda p: -len(p.parts)):
+        if folder != out and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+
+
+def check_run_record(out_dir: Path) -> Path:
+    """``OUT_DIR/generate.json``, the record of a ``mapsam generate`` run, unless a file of that
+    name is not one (then it is refused, before any scene is written, and left alone)."""
+    path = out_dir / RUN_RECORD
+    if not path.exists():
+        return path
+    record = read_json(path, "generate record") if path.is_file() else None
+    fields = {f.name for f in dataclasses.fields(GenerateConfig)}
+    if not isinstance(record, dict) or not (
+        record.get("generator") == GENERATOR or set(record) <= fields  # an older record
+    ):
+        raise InputError(
+            f"{path}: not a record mapsam generate wrote; it is not replaced: move it away or "
+            "choose another folder"
+        )
+    return path
 
 
 @dataclass
@@ -311,6 +376,7 @@ class SceneJob:
             "objects": self.scene.n_objects,
             "fps": self.traj_cfg.fps,
             "recipe": RECIPE_FILE,
+            "complete": False,  # until every frame is written: a killed scene is refused
         }
 
     def render_frame(self, f: int) -> None:
@@ -384,10 +450,9 @@ def generate_scene(
         raise InputError(f"color_ext must be 'jpg' or 'png', got {color_ext!r}")
     if workers < 1:
         raise InputError(f"workers must be at least 1, got {workers}")
+    check_seed(seed)
     out = Path(out_dir)
-    check_target(out, overwrite)
-    if out.is_dir() and overwrite:
-        shutil.rmtree(out)
+    replace_scene(out, check_target(out, overwrite))
     make_dirs(out)
     spec = SceneSpec(
         style, int(seed), int(frames), color_size, depth_size, bool(noise), room_type, color_ext
@@ -401,17 +466,20 @@ def generate_scene(
                 job.render_frame(f)
         finally:
             job.close()
-        return out
-    job.close()
-    import multiprocessing as mp
+    else:
+        job.close()
+        import multiprocessing as mp
 
-    chunk = max(1, min(16, frames // (4 * workers)))
-    chunks = [list(range(i, min(i + chunk, frames))) for i in range(0, frames, chunk)]
-    ctx = mp.get_context("spawn")  # a fresh interpreter per worker: GL contexts do not fork
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(spec, out)) as pool:
-        done = pool.imap_unordered(_worker_render, chunks)
-        for _ in progress(done, desc, total=len(chunks), unit="chunk") if show_progress else done:
-            pass
+        chunk = max(1, min(16, frames // (4 * workers)))
+        chunks = [list(range(i, min(i + chunk, frames))) for i in range(0, frames, chunk)]
+        ctx = mp.get_context("spawn")  # a fresh interpreter per worker: GL contexts do not fork
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(spec, out)) as pool:
+            done = pool.imap_unordered(_worker_render, chunks)
+            for _ in (
+                progress(done, desc, total=len(chunks), unit="chunk") if show_progress else done
+            ):
+                pass
+    write_json(out / META_FILE, {**read_json(out / META_FILE, "scene metadata"), "complete": True})
     return out
 
 
@@ -446,7 +514,11 @@ def generate_scenes(
     if cfg.scenes < 1:
         raise InputError(f"scenes must be at least 1, got {cfg.scenes}")
     _check_inputs(cfg.frames, cfg.color_size, cfg.depth_size)
+    check_seed(cfg.seed)
+    if workers < 1:
+        raise InputError(f"workers must be at least 1, got {workers}")
     out = Path(out_dir)
+    record = check_run_record(out)
     targets = [out / f"{cfg.domain}_{i:04d}" for i in range(cfg.scenes)]
     for target in targets:
         check_target(target, overwrite)  # every scene before the first is written
@@ -467,8 +539,9 @@ def generate_scenes(
         if cfg.preview:
             from mapsam.data.synthetic.preview import write_preview
 
-            write_preview(path, path / "preview.png")
+            write_preview(path, path / PREVIEW_FILE)
         paths.append(path)
+    write_json(record, {"generator": GENERATOR, **to_dict(cfg)})
     return paths
 
 
