@@ -6,8 +6,11 @@ The refine stage of ``mapsam run`` on its own. Reads the label folder ``--pseudo
 the scene's colour image at its native size. Writes ``<out>/<i>.png`` (refined labels at the
 pseudo-label's size), ``<out>/records/<i>.json`` (every prompt, its mask and what became of
 it), ``<out>/records/<i>_masks.png`` (uint16: 1 + index of the mask that labelled each pixel,
-0 = filled, at the SAM input size) and ``<out>/refine.json`` (settings, timings). Frames
-already refined are skipped unless ``--overwrite``, so an interrupted run resumes.
+0 = filled, at the SAM input size) and ``<out>/refine.json`` (settings, timings). The output
+folder is owned and locked like a run folder (:mod:`mapsam.output_folder`), and its
+``stage.json`` keys the frames on the settings, the model and the colour, pseudo-label and
+confidence files: frames already refined under the same key are skipped unless
+``--overwrite`` (an interrupted run resumes), and after a change every frame is refined again.
 """
 
 from __future__ import annotations
@@ -45,12 +48,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args, to_dict
-    from mapsam.data.label_folder import frame_ids, label_path
-    from mapsam.data.scannet import Scene
+    from mapsam.data.fingerprint import stat_digest
+    from mapsam.data.label_folder import CONFIDENCE_DIR, frame_ids
+    from mapsam.data.scannet import COLOR_DIR, Scene
     from mapsam.errors import InputError
     from mapsam.io import write_json
+    from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
-    from mapsam.pipeline.stage_dir import Tally
+    from mapsam.pipeline.stage_dir import StageDir
     from mapsam.refinement.backends import SegmenterConfig, build_segmenter
     from mapsam.refinement.config import RefineConfig, preset_string
     from mapsam.refinement.embedding_cache import EmbeddingCache
@@ -69,26 +74,37 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise InputError(f"{pseudo}: frames {unknown[:5]} are not in scene {scene.root}")
     out = Path(args.out)
-    todo = [i for i in frames if args.overwrite or not label_path(out, i).exists()]
-    sam = build_segmenter(seg_cfg)
-    cache = EmbeddingCache(directory=args.embedding_cache)
     confidence = Path(args.confidence) if args.confidence else None
-    timing = stages.refine(
-        scene, todo, pseudo, out, cfg, options, sam, cache, Tally(), confidence, masks=True
-    )
-    summary = {
-        "scene": str(scene.root),
-        "pseudo": str(pseudo),
-        "frames_refined": len(todo),
-        "frames_skipped": len(frames) - len(todo),
-        "options": preset_string(options),
-        "config": to_dict(cfg),
-        "segmenter": {**to_dict(seg_cfg), "model_id": sam.model_id},
-        "mean_ms_per_frame": {k: round(v, 1) for k, v in timing["ms_per_frame"].items()},
-        "mean_prompts_per_frame": round(timing["prompts_per_frame"], 1),
-        "embedding_cache": {"hits": cache.hits, "misses": cache.misses},
-    }
-    write_json(out / "refine.json", summary)
+    with owned_folder(out, "refine"):
+        sam = build_segmenter(seg_cfg)  # once the folder is locked: a second refine stops first
+        inputs = {
+            "color": stat_digest(scene.root / COLOR_DIR),
+            "pseudo": stat_digest(pseudo),
+            "confidence": stat_digest(confidence or pseudo / CONFIDENCE_DIR),
+        }
+        params = {**inputs, "refine": to_dict(cfg), "sam": sam.model_id}
+        files = stages.refined_files(out)
+        stage = StageDir(out, params, lambda i: [*files(i), stages.masks_path(out, i)])
+        stage.begin()
+        todo = list(frames) if args.overwrite else stage.todo(frames)
+        cache = EmbeddingCache(directory=args.embedding_cache)
+        timing = stages.refine(
+            scene, todo, pseudo, out, cfg, options, sam, cache, stage, confidence, masks=True
+        )
+        stage.finish(timing)
+        summary = {
+            "scene": str(scene.root),
+            "pseudo": str(pseudo),
+            "frames_refined": len(todo),
+            "frames_skipped": len(frames) - len(todo),
+            "options": preset_string(options),
+            "config": to_dict(cfg),
+            "segmenter": {**to_dict(seg_cfg), "model_id": sam.model_id},
+            "mean_ms_per_frame": {k: round(v, 1) for k, v in timing["ms_per_frame"].items()},
+            "mean_prompts_per_frame": round(timing["prompts_per_frame"], 1),
+            "embedding_cache": {"hits": cache.hits, "misses": cache.misses},
+        }
+        write_json(out / "refine.json", summary)
     print(
         f"refined {len(todo)} frames into {out} ({summary['frames_skipped']} already done); "
         f"ms per frame {summary['mean_ms_per_frame']}"
