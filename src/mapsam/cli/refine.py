@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args, to_dict
-    from mapsam.data.fingerprint import stat_digest
+    from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, stat_digest
     from mapsam.data.label_folder import CONFIDENCE_DIR, frame_ids
     from mapsam.data.scannet import COLOR_DIR, Scene
     from mapsam.errors import InputError
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     with owned_folder(out, "refine"):
         sam = build_segmenter(seg_cfg)  # once the folder is locked: a second refine stops first
         inputs = {
-            "color": stat_digest(scene.root / COLOR_DIR),
+            "color": hashed_digest(scene.root / COLOR_DIR, out / HASH_CACHE),
             "pseudo": stat_digest(pseudo),
             "confidence": stat_digest(confidence or pseudo / CONFIDENCE_DIR),
         }

@@ -13,7 +13,7 @@ from typing import Any
 
 from mapsam.camera import format_size
 from mapsam.config import to_dict
-from mapsam.data.fingerprint import SceneFingerprint, scene_id
+from mapsam.data.fingerprint import HASH_CACHE, SceneFingerprint, scene_id
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import require_frames, select_frames
 from mapsam.device import pick_device, seed_everything
@@ -103,7 +103,7 @@ def run_scene(
     scene = Scene(scene_dir, size=fc.size, label_map=fc.label_map)
     out = SceneRun(run_root, scene.name)
     sel = require_frames(scene, select_frames(scene))
-    fingerprint = SceneFingerprint.of(scene)
+    fingerprint = SceneFingerprint.of(scene, out.root / HASH_CACHE)
     write_json(out.selection, sel.to_dict())
     render_ids = sel.frames[:: fc.every]
     integrate_ids = sel.frames[:: fc.integrate_every]

@@ -22,9 +22,10 @@ from typing import Any, Protocol
 
 from mapsam.errors import InputError
 from mapsam.io import make_dirs, read_json, write_json
-from mapsam.output_folder import LOCK_FILE, MARKER_FILE
 
 STAGE_FILE = "stage.json"
+OWN_PREFIX = ".mapsam"
+"""mapsam's own files in a folder: its marker, lock, hash cache and temporary files."""
 FLUSH_SECONDS = 1.0
 """How often progress is written to ``stage.json`` (frames not yet recorded are redone)."""
 
@@ -38,14 +39,14 @@ def is_complete(folder: str | Path, key: str) -> bool:
 
 def check_stage_folder(folder: str | Path) -> None:
     """Refuse a stage folder that holds files but no ``stage.json``: mapsam did not write
-    them, and does not replace them (an owned folder's marker and lock do not count: a command's
-    output folder, such as ``mapsam refine``'s, may be its stage folder)."""
+    them, and does not replace them (mapsam's own ``.mapsam*`` files, such as an owned folder's
+    marker and lock, do not count: a command's output folder, such as ``mapsam refine``'s, may
+    be its stage folder)."""
     folder = Path(folder)
-    own = (MARKER_FILE, LOCK_FILE)
     if (
         not (folder / STAGE_FILE).exists()
         and folder.is_dir()
-        and any(p.name not in own for p in folder.iterdir())
+        and any(not p.name.startswith(OWN_PREFIX) for p in folder.iterdir())
     ):
         raise InputError(
             f"{folder}: holds files but no {STAGE_FILE}, so mapsam did not write them and "
