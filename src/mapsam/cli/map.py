@@ -79,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     labels = label_source(args.labels, scene)
     smap = SemanticMap(cfg, pick_device(args.device), threads=args.map_threads)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
+    scene.check_files(sel.frames)
     warning = check_scene_depth(scene, sel.frames)
     if warning:
         print(f"warning: {scene.root}: {warning}", file=sys.stderr)

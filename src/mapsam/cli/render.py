@@ -71,17 +71,19 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.io import write_json
     from mapsam.mapping import SemanticMap
     from mapsam.mapping.config import RenderConfig
+    from mapsam.mapping.storage import load_meta
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
     from mapsam.pipeline.stage_dir import Tally
 
-    smap = SemanticMap.load(args.map, pick_device(args.device), threads=args.map_threads)
+    device = pick_device(args.device)
     scene = open_scene(args.scene, args)
-    check_map_scene(args.map, smap.scene_id, scene, args.other_scene)
+    check_map_scene(args.map, load_meta(args.map).get("scene_id"), scene, args.other_scene)
     out = Path(args.out)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
     render_cfg = from_args(RenderConfig, args)
     with owned_folder(out, "render"):
+        smap = SemanticMap.load(args.map, device, threads=args.map_threads)  # once locked
         summary = stages.render(scene, sel.frames, out, render_cfg, smap, Tally(), args.depth)
         seconds = summary["seconds"]
         record = {

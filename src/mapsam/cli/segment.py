@@ -60,10 +60,12 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.segmentation.inference import load_labeler
 
     scene = open_scene(args.scene, args)
-    labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
+    net = from_args(NetworkConfig, args).validate()
     frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
+    scene.check_files(frames)
     out = Path(args.out)
     with owned_folder(out, "segment"):
+        labeler, ckpt = load_labeler(net)  # once locked: a second segment here stops at once
         seconds = stages.segment(scene, frames, out, labeler, Tally())["seconds"]
         summary = {
             "checkpoint": str(ckpt.path),

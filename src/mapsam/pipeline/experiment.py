@@ -12,6 +12,7 @@ cell reuse SAM's image embeddings.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ from typing import Any
 from mapsam.camera import Size, format_size, parse_size
 from mapsam.config import option, to_dict
 from mapsam.data.scannet import Scene
+from mapsam.errors import InputError
 from mapsam.io import write_json
 from mapsam.output_folder import owned_folder
 from mapsam.pipeline.config import RunConfig
@@ -154,6 +156,10 @@ def run_experiment(
     scenes = check_scenes([Path(d) for d in scene_dirs], base)
     run_root = Path(run_root)
     plan = cells(exp)
+    for cell in plan:  # the voxels and strategies the cells set, before the folder is touched
+        dataclasses.replace(base.map, voxel_size=cell.voxel).validate()
+        if cell.strategy not in ("calc", "grid"):
+            raise InputError(f"strategies: {cell.strategy!r} is not 'calc' or 'grid'")
     job = ExperimentJob(run_root, base, plan)
     result: dict[str, Any] = {
         "scene_dirs": {s.name: str(s.root) for s in scenes},
