@@ -6,6 +6,7 @@ test_pipeline.py, which has a run to reuse."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -20,10 +21,11 @@ import pytest
 from conftest import write_tiny_scene
 from mapsam.cli import build_parser, main
 from mapsam.config import from_args
+from mapsam.data import Scene
 from mapsam.errors import InputError
 from mapsam.io import TEMP_PREFIX, write_image
 from mapsam.mapping import SemanticMap
-from mapsam.output_folder import LOCK_FILE, MARKER_FILE, claim, owned_folder
+from mapsam.output_folder import LOCK_FILE, MARKER_FILE, FolderLock, claim, owned_folder
 from mapsam.pipeline.config import RunConfig
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
@@ -317,3 +319,154 @@ def test_a_stale_stage_is_replaced_frame_by_frame_and_its_time_summed(tmp_path, 
     assert timing == {"frames_computed": 2, "seconds": 0.75, "seconds_per_frame": 0.375}
     assert sorted(p.name for p in folder.glob("*.txt")) == ["0.txt", "1.txt", "notes.txt"]
     assert (folder / "1.txt").read_text() == "new", "frame 2 was stale and mapsam's: removed"
+
+
+# issue 32: refused commands change nothing, unmarked folders, the lock first, killed generate ---
+
+
+def run_args(scene: Path, out: Path, *extra: str) -> list[str]:
+    return ["run", str(scene), "--checkpoint", str(out.parent / "none.pt"), "--out", str(out),
+            "--size", "64x48", "--device", "cpu", *extra]  # fmt: skip
+
+
+def test_an_unmarked_folder_is_adopted_only_when_the_user_says_so(scene, tmp_path, monkeypatch,
+                                                                  capsys):  # fmt: skip
+    from mapsam.pipeline import run
+
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "config.json").write_text("{}")
+    assert main(run_args(scene, legacy)) == 2
+    assert "taken over with --adopt" in capsys.readouterr().err
+    assert sorted(p.name for p in legacy.iterdir()) == ["config.json"]
+
+    def stop(*args):
+        raise KeyboardInterrupt  # once the folder is claimed and locked
+
+    monkeypatch.setattr(run, "load_models", stop)
+    assert main([*run_args(scene, legacy), "--adopt"]) == 130
+    assert "adopted as a run folder (--adopt)" in capsys.readouterr().err
+    assert (legacy / MARKER_FILE).is_file() and (legacy / "config.json").read_text() == "{}"
+
+
+def test_a_second_run_is_refused_before_it_loads_its_models(scene, tmp_path, monkeypatch, capsys):
+    from mapsam.pipeline.run import Models
+
+    def never(*args):
+        raise AssertionError("models loaded before the lock was taken")
+
+    monkeypatch.setattr(Models, "load", never)
+    folder = tmp_path / "run"
+    claim(folder, "run")
+    lock = FolderLock(folder).acquire()
+    try:
+        assert main(run_args(scene, folder)) == 2
+    finally:
+        lock.release()
+    assert f"in use by process {os.getpid()}" in capsys.readouterr().err
+
+
+def test_a_run_refused_after_its_folder_was_made_leaves_no_folder(scene, tmp_path, capsys):
+    out = tmp_path / "a" / "b" / "run"
+    assert main(run_args(scene, out)) == 2  # the checkpoint does not exist
+    assert "none.pt" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
+
+
+def test_a_generate_killed_part_way_is_refused_until_made_again(tmp_path, monkeypatch, capsys):
+    from mapsam.data.synthetic import generate
+
+    args = ["generate", str(tmp_path / "data"), "--domain", "target-A", "--frames", "4",
+            "--color-size", "32x24", "--depth-size", "32x24"]  # fmt: skip
+    scene = tmp_path / "data" / "target-A_0000"
+    real = generate.SceneJob.render_frame
+
+    def killed_at_frame_2(self, f):
+        if f == 2:
+            raise KeyboardInterrupt
+        real(self, f)
+
+    monkeypatch.setattr(generate.SceneJob, "render_frame", killed_at_frame_2)
+    assert main(args) == 130
+    monkeypatch.undo()
+    assert len(list((scene / "color").iterdir())) == 2
+    for cmd in (["info", str(scene)], [*map_args(scene, tmp_path / "m.npz"), "--labels", "none"]):
+        assert main(cmd) == 2
+        assert "incomplete scene" in capsys.readouterr().err
+    assert not (tmp_path / "data" / "generate.json").exists(), "written once every scene is"
+    (scene / "color" / f"{TEMP_PREFIX}{dead_pid()}.3.x.jpg").write_bytes(b"half")
+    assert main([*args, "--overwrite"]) == 0
+    assert main(["info", str(scene)]) == 0
+    assert (tmp_path / "data" / "generate.json").is_file()
+
+
+def test_map_no_mesh_over_a_map_removes_its_old_mesh_only(scene, tmp_path, capsys):
+    out = tmp_path / "m.npz"
+    assert main(map_args(scene, out)) == 0
+    assert out.with_suffix(".ply").is_file()
+    assert main([*map_args(scene, out), "--no-mesh"]) == 0
+    assert not out.with_suffix(".ply").exists(), "no mesh of another map beside this one"
+    assert json.loads(out.with_suffix(".json").read_text())["mesh"] is None
+    out.with_suffix(".ply").write_text("my mesh")  # the user's, now
+    assert main([*map_args(scene, out), "--no-mesh"]) == 0
+    assert out.with_suffix(".ply").read_text() == "my mesh"
+    assert main(map_args(scene, out)) == 2
+    assert "m.ply: not written by mapsam map" in capsys.readouterr().err
+
+
+def test_a_mirrored_pose_names_its_determinant():
+    from mapsam.camera import check_pose
+
+    pose = np.diag([-1.0, 1, 1, 1])
+    with pytest.raises(InputError, match=r"reflection \(determinant -1"):
+        check_pose(pose, "pose/3.txt")
+
+
+def test_refine_owns_its_folder_and_recomputes_after_a_settings_change(scene, tmp_path, capsys):
+    pseudo = tmp_path / "pseudo"
+    label = np.full((48, 64), 1, np.uint8)  # a wall and a table: a few prompts
+    label[20:40, 10:40] = 7
+    for i in (0, 1):
+        write_image(pseudo / f"{i}.png", label)
+    out = tmp_path / "refined"
+    args = ["refine", str(scene), "--pseudo", str(pseudo), "--out", str(out)]
+
+    def record() -> dict:
+        return json.loads((out / "refine.json").read_text())
+
+    assert main(args) == 0
+    assert record()["frames_refined"] == 2
+    assert main(args) == 0
+    assert record()["frames_skipped"] == 2, "the same settings: nothing to do"
+    assert main([*args, "--preset", "erd"]) == 0
+    assert record()["frames_refined"] == 2 and record()["config"]["preset"] == "erd"
+    assert json.loads((out / "stage.json").read_text())["params"]["refine"]["preset"] == "erd"
+    lock = FolderLock(out).acquire()
+    try:
+        assert main(args) == 2
+    finally:
+        lock.release()
+    assert f"in use by process {os.getpid()}" in capsys.readouterr().err
+
+
+def test_a_new_colour_image_of_the_same_size_and_time_is_noticed(scene, tmp_path, monkeypatch):
+    from mapsam.data import fingerprint
+    from mapsam.data.fingerprint import HASH_CACHE, SceneFingerprint
+
+    cache = tmp_path / "run" / HASH_CACHE
+    first = SceneFingerprint.of(Scene(scene), cache).color
+    image = scene / "color" / "2.png"
+    st = image.stat()
+    data = bytearray(image.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size ...
+    image.write_bytes(bytes(data))
+    os.utime(image, ns=(st.st_atime_ns, st.st_mtime_ns))  # ... and time: touch -r
+    assert image.stat().st_size == st.st_size and image.stat().st_mtime_ns == st.st_mtime_ns
+    second = SceneFingerprint.of(Scene(scene), cache).color
+    assert second != first
+
+    def read(path):
+        raise AssertionError(f"{path} read again though unchanged")
+
+    monkeypatch.setattr(fingerprint, "file_blake2b", read)
+    assert SceneFingerprint.of(Scene(scene), cache).color == second, "cached by stat"
