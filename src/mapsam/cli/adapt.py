@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{step['scene']}: trained {step['train_seconds']:.0f} s", flush=True)
 
     out = Path(args.out)
-    with owned_folder(out, ADAPT_KIND, legacy_record=RECORD_FILE):
+    with owned_folder(out, ADAPT_KIND, legacy_record=RECORD_FILE if args.adopt else None):
         result = adapt_sequence(
             args.scenes,
             args.checkpoint,

@@ -88,18 +88,22 @@ def run(args: argparse.Namespace) -> int:
 
     from mapsam.camera import format_size
     from mapsam.cli.common import open_scene
+    from mapsam.config import from_args
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
     from mapsam.pipeline.reused_labels import SEGMENT_RECORD
     from mapsam.pipeline.stage_dir import Tally
+    from mapsam.segmentation.config import NetworkConfig
 
     scene = open_scene(args.scene, args)
-    labeler, about = load(args, scene)
+    from_args(NetworkConfig, args).validate()  # a bad value stops before the folder is made
     frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
+    scene.check_files(frames)
     out = Path(args.out)
     with owned_folder(out, "segment"):
+        labeler, about = load(args, scene)  # once locked: a second segment here stops at once
         seconds = stages.segment(scene, frames, out, labeler, Tally())["seconds"]
         summary = {
             **about,
