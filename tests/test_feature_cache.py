@@ -14,12 +14,14 @@ from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.errors import InputError
 from mapsam.io import read_json, write_json
+from mapsam.report.training import training_curve
 from mapsam.segmentation.config import HeadStageConfig, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import scene_frames
 from mapsam.segmentation.feature_cache import build_feature_cache, evaluate_cached
 from mapsam.segmentation.inference import Labeler, evaluate
 from mapsam.segmentation.model import build_model, to_input
-from mapsam.segmentation.train import lr_factor, stage_path, train_source
+from mapsam.segmentation.source_training import stage_path, train_source
+from mapsam.segmentation.train import lr_factor
 
 SIZE = (64, 48)
 
@@ -141,7 +143,7 @@ def test_cached_run_killed_and_resumed_ends_with_the_same_weights(tmp_path, scen
     assert all("train_miou" in h and "val_miou" in h for h in record["head_history"])
     assert "train_miou" in record["history"][0] and record["complete"]
     assert stage_path(tmp_path / "b" / "m.pt", "head").is_file()
-    assert (tmp_path / "b" / "m.png").read_bytes()[:4] == b"\x89PNG", "the training curve"
+    assert training_curve(record)[:4] == b"\x89PNG", "the record draws the training curve"
     assert (tmp_path / "b" / "m.features" / "train" / "cache.json").is_file()
 
 
@@ -169,7 +171,7 @@ def test_warm_restart_starts_from_the_given_checkpoint(tmp_path, scene_dir):
     assert "init_sha256" in record["config"]
     # The record carries the epochs that made the starting point, for the curve of the chain.
     assert [(e["stage"], e["run"]) for e in record["earlier_history"]] == [("head", 0)] * 2
-    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+    assert training_curve(record)[:4] == b"\x89PNG"
     with pytest.raises(InputError, match="exclude each other"):
         train_source(
             [scene_dir],

@@ -20,7 +20,8 @@ from mapsam.segmentation.config import AugmentConfig, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import SegmentationDataset, augment, scene_frames
 from mapsam.segmentation.inference import Labeler
 from mapsam.segmentation.model import build_model
-from mapsam.segmentation.train import class_weights, fit, train_source
+from mapsam.segmentation.source_training import train_source
+from mapsam.segmentation.train import class_weights, fit
 
 SIZE = (64, 48)
 CLASSES = (nyu40.ID["wall"], nyu40.ID["floor"], nyu40.ID["table"], nyu40.ID["chair"])
@@ -372,6 +373,7 @@ def test_cli_train_source_then_segment(tmp_path, scene_dir, capsys):
     args += ["--epochs", "1", "--batch-size", "4", "--val", str(scene_dir), "--half"]
     assert main(args) == 0
     assert "val mIoU" in capsys.readouterr().out
+    assert (tmp_path / "m.png").read_bytes()[:4] == b"\x89PNG", "the CLI draws the curve"
     assert main(args) == 0
     assert "already trained" in capsys.readouterr().out
     out = tmp_path / "labels"

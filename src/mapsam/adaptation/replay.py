@@ -13,8 +13,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from mapsam.adaptation.config import ReplayConfig
+from mapsam.data.selection import spread
 from mapsam.segmentation.dataset import LabelledFrame
-from mapsam.segmentation.train import Plan, spread
+from mapsam.segmentation.train import Plan
 
 
 def replay_pool(

@@ -35,8 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args
+    from mapsam.io import read_json, write_bytes
+    from mapsam.report.training import training_curve
     from mapsam.segmentation.config import SourceConfig
-    from mapsam.segmentation.train import summary_path, train_source
+    from mapsam.segmentation.source_training import train_source
+    from mapsam.segmentation.train import summary_path
 
     cfg = from_args(SourceConfig, args)
 
@@ -55,7 +58,10 @@ def run(args: argparse.Namespace) -> int:
         )
 
     result = train_source(args.scenes, args.out, cfg, args.val, args.label_map, on_epoch=report)
+    record = summary_path(Path(args.out))
+    curve = Path(args.out).with_suffix(".png")
+    write_bytes(curve, training_curve(read_json(record, "training record")))
     if result.resumed_from == cfg.train.epochs:
         print(f"{args.out}: already trained with this config (delete it to train again)")
-    print(f"checkpoint {args.out}; config and metrics in {summary_path(Path(args.out))}")
+    print(f"checkpoint {args.out}; config and metrics in {record}, curve {curve}")
     return 0

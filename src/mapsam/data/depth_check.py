@@ -22,6 +22,7 @@ from mapsam.data.depth_scale import (
     measure_depth_factor,
 )
 from mapsam.data.scannet import DEPTH_SHIFT, Scene
+from mapsam.data.selection import spread
 
 PLAUSIBLE_MEDIAN_M = (0.2, 8.0)
 SAMPLE_FRAMES = 20
@@ -40,10 +41,10 @@ def depth_statistics(scene: Scene, frame_ids: list[int] | None = None) -> dict[s
     ids = scene.frame_ids if frame_ids is None else frame_ids
     if not ids:
         return {"frames_sampled": 0, "valid_share": 0.0}
-    picks = np.unique(np.linspace(0, len(ids) - 1, min(SAMPLE_FRAMES, len(ids))).round())
+    picks = spread(ids, SAMPLE_FRAMES)
     values, pixels = [], 0
-    for k in picks.astype(int):
-        depth = scene.read_depth_native(ids[k])
+    for frame_id in picks:
+        depth = scene.read_depth_native(frame_id)
         pixels += depth.size
         values.append(depth[depth > 0])
     valid = np.concatenate(values)

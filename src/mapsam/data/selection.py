@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+
+import numpy as np
 
 from mapsam.camera import is_finite_pose
 from mapsam.data.scannet import COLOR_DIR, Scene
@@ -66,3 +69,13 @@ def require_frames(scene: Scene, sel: FrameSelection) -> FrameSelection:
             "pose (all are skipped as untracked): nothing to work on"
         )
     return sel
+
+
+def spread(items: Sequence, n: int) -> list:
+    """``n`` items evenly spaced over ``items``, the first and last included (all of them when
+    there are fewer): frames to show, to sample or to replay."""
+    if n >= len(items):
+        return list(items)
+    if n <= 0:
+        return []
+    return [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]

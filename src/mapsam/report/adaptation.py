@@ -150,11 +150,10 @@ def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes |
     from mapsam.adaptation.config import AdaptConfig
     from mapsam.config import from_args
     from mapsam.data.scannet import Scene
-    from mapsam.data.selection import select_frames
+    from mapsam.data.selection import select_frames, spread
     from mapsam.evaluation import ConfusionMatrix
     from mapsam.segmentation.checkpoint import load_checkpoint
     from mapsam.segmentation.inference import Labeler
-    from mapsam.segmentation.train import spread
 
     cfg = from_args(AdaptConfig, rec["config"])
     source = load_checkpoint(rec["checkpoint"]).model

@@ -9,11 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from mapsam.report.figures import figure_png
-
-
-def next_run(earlier: list[dict[str, Any]]) -> int:
-    """The ``run`` number of a training run that goes on from the epochs ``earlier``."""
-    return 1 + max((e.get("run", 0) for e in earlier), default=-1)
+from mapsam.segmentation.source_training import next_run
 
 
 def training_curve(record: dict[str, Any]) -> bytes:

@@ -12,6 +12,7 @@ import numpy as np
 
 from mapsam import labels as nyu40
 from mapsam.data.scannet import Scene
+from mapsam.data.selection import spread
 from mapsam.io import write_image
 
 TILE_WIDTH = 240
@@ -36,7 +37,7 @@ def contact_sheet(scene_dir: str | Path, rows: int = 4, tile_width: int = TILE_W
     scene = Scene(scene_dir, size=None)
     w, h = scene.color_size
     size = (tile_width, max(1, round(tile_width * h / w)))
-    picks = np.unique(np.linspace(0, len(scene) - 1, min(rows, len(scene))).round().astype(int))
+    picks = spread(range(len(scene)), rows)
     seen = np.zeros(nyu40.NUM_CLASSES + 1, bool)
     lines = []
     for pos in picks:
