@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
-    from mapsam.pipeline.reused_labels import SEGMENT_RECORD
+    from mapsam.pipeline.layout import SEGMENT_RECORD
 
     scene = open_scene(args.scene, args)
     files = NetworkFiles(Path(args.src), from_args(LabelImportConfig, args))

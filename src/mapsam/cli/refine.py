@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
+    from mapsam.pipeline.layout import masks_path
     from mapsam.pipeline.stage_dir import StageDir
     from mapsam.refinement.backends import SegmenterConfig, build_segmenter
     from mapsam.refinement.config import RefineConfig, preset_string
@@ -84,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         }
         params = {**inputs, "refine": to_dict(cfg), "sam": sam.model_id}
         files = stages.refined_files(out)
-        stage = StageDir(out, params, lambda i: [*files(i), stages.masks_path(out, i)])
+        stage = StageDir(out, params, lambda i: [*files(i), masks_path(out, i)])
         stage.begin()
         todo = list(frames) if args.overwrite else stage.todo(frames)
         cache = EmbeddingCache(directory=args.embedding_cache)

@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
-    from mapsam.pipeline.reused_labels import SEGMENT_RECORD
+    from mapsam.pipeline.layout import SEGMENT_RECORD
     from mapsam.pipeline.stage_dir import Tally
     from mapsam.segmentation.config import NetworkConfig
 

@@ -9,10 +9,12 @@
     RUN/<scene>/map_5cm/                 map.npz, mesh.ply
     RUN/<scene>/pseudo_5cm/              <i>.png labels, confidence/<i>.png, depth/<i>.png
     RUN/<scene>/refined_5cm_<strategy>_<preset>_<samsize>/   <i>.png, records/<i>.json
+                                         (and records/<i>_masks.png)
     RUN/<scene>/metrics.json             mIoU of DeepLab, pseudo and refined labels
 
 Each stage folder holds ``stage.json`` (see :mod:`mapsam.pipeline.stage_dir`); the run folder
-holds the marker and lock of :mod:`mapsam.output_folder`.
+holds the marker and lock of :mod:`mapsam.output_folder`. A label folder made outside a run
+(``mapsam segment``, ``import-labels``) holds ``segment.json``.
 """
 
 from __future__ import annotations
@@ -28,6 +30,22 @@ RUN_KIND = "run"
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.json"
 SELECTION_FILE = "selection.json"
+MAP_FILE = "map.npz"
+MESH_FILE = "mesh.ply"
+RECORDS_DIR = "records"
+"""Inside a refine stage: per frame, its prompts and masks."""
+SEGMENT_RECORD = "segment.json"
+"""Beside a label folder that ``mapsam segment`` or ``import-labels`` wrote: what made it."""
+
+
+def record_path(folder: Path, frame_id: int) -> Path:
+    """Every prompt of a refined frame, its mask and what became of it (JSON)."""
+    return Path(folder) / RECORDS_DIR / f"{frame_id}.json"
+
+
+def masks_path(folder: Path, frame_id: int) -> Path:
+    """uint16 image of a refined frame: 1 + the index of the mask that labelled each pixel."""
+    return Path(folder) / RECORDS_DIR / f"{frame_id}_masks.png"
 
 
 def voxel_tag(voxel_size: float) -> str:

@@ -16,9 +16,9 @@ from mapsam.data.label_folder import confidence_path, label_path, read_labels
 from mapsam.data.scannet import Scene
 from mapsam.errors import InputError
 from mapsam.io import read_json
+from mapsam.pipeline.layout import SEGMENT_RECORD
 from mapsam.pipeline.stage_dir import StageDir
 
-SEGMENT_RECORD = "segment.json"
 """The summary ``mapsam segment`` writes beside its labels."""
 
 

@@ -24,7 +24,14 @@ from mapsam.output_folder import owned_folder
 from mapsam.pipeline import stages
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.executor import ExecutorConfig, execute
-from mapsam.pipeline.layout import CONFIG_FILE, METRICS_FILE, RUN_KIND, SceneRun
+from mapsam.pipeline.layout import (
+    CONFIG_FILE,
+    MAP_FILE,
+    MESH_FILE,
+    METRICS_FILE,
+    RUN_KIND,
+    SceneRun,
+)
 from mapsam.pipeline.reused_labels import reused_labels
 from mapsam.pipeline.stage_dir import StageDir, check_stage_folder, params_key
 from mapsam.refinement.config import preset_string
@@ -151,14 +158,14 @@ def run_scene(
 
         if "map" not in smap_cache:
             if mapped.begin():
-                smap = SemanticMap.load(mapped.path / stages.MAP_FILE, device)
+                smap = SemanticMap.load(mapped.path / MAP_FILE, device)
                 timings["integrate"] = mapped.summary
             else:
                 smap = SemanticMap(cfg.map, device)
                 smap.scene_id = scene_id(scene, fingerprint)
                 summary = stages.integrate(scene, integrate_ids, seg.path, smap)
-                smap.save(mapped.path / stages.MAP_FILE)
-                smap.to_mesh().write_ply(mapped.path / stages.MESH_FILE)
+                smap.save(mapped.path / MAP_FILE)
+                smap.to_mesh().write_ply(mapped.path / MESH_FILE)
                 timings["integrate"] = mapped.finish(summary)
             smap_cache["map"] = smap
         return smap_cache["map"]

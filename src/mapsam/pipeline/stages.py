@@ -30,6 +30,7 @@ from mapsam.data.label_folder import (
 )
 from mapsam.data.scannet import Scene
 from mapsam.evaluation import ConfusionMatrix, EvalConfig
+from mapsam.pipeline.layout import masks_path, record_path
 from mapsam.pipeline.stage_dir import FrameLog, StageDir
 from mapsam.progress import progress
 
@@ -40,10 +41,6 @@ if TYPE_CHECKING:
     from mapsam.refinement.embedding_cache import EmbeddingCache
     from mapsam.refinement.segmenter import PromptableSegmenter
     from mapsam.segmentation.inference import Labeler
-
-MAP_FILE = "map.npz"
-MESH_FILE = "mesh.ply"
-RECORDS_DIR = "records"
 
 LabelSource = Path | Literal["gt"] | None
 """What the map fuses: a label folder, the scene's GT, or nothing (geometry only)."""
@@ -62,16 +59,6 @@ def rendered_files(folder: Path) -> Callable[[int], list[Path]]:
 def refined_files(folder: Path) -> Callable[[int], list[Path]]:
     """The files of one frame of a refine stage: labels and the prompt record."""
     return lambda i: [label_path(folder, i), record_path(folder, i)]
-
-
-def record_path(folder: Path, frame_id: int) -> Path:
-    """Every prompt of a refined frame, its mask and what became of it (JSON)."""
-    return Path(folder) / RECORDS_DIR / f"{frame_id}.json"
-
-
-def masks_path(folder: Path, frame_id: int) -> Path:
-    """uint16 image of a refined frame: 1 + the index of the mask that labelled each pixel."""
-    return Path(folder) / RECORDS_DIR / f"{frame_id}_masks.png"
 
 
 def cached(stage: StageDir, ids: list[int], work: Callable[[list[int]], dict]) -> dict:
