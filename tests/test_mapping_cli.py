@@ -30,9 +30,7 @@ def scene_dir(tmp_path_factory):
     return root
 
 
-def test_map_then_render_gives_pseudo_labels_close_to_gt(
-    scene_dir, tmp_path, monkeypatch, capsys
-):
+def test_map_then_render_gives_pseudo_labels_close_to_gt(scene_dir, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MAPSAM_PROGRESS", "0")
     out = tmp_path / "map.npz"
     size = ["--size", "80x60"]

@@ -288,6 +288,31 @@ def test_labels_from_a_run_are_found_by_scene_id_not_folder_name(tiny_inputs, cl
     write_tiny_scene(other_room, n=10, size=SIZE)
     with pytest.raises(InputError, match=r"no outputs of scene .* holds another scene \(id"):
         labels_from_run(run, Scene(other_room, size=SIZE), "refined")
+    # A label file edited after the run is refused by content, naming it (size, mtime aside).
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    edited = sorted((copy / refined.relative_to(run)).glob("*.png"))[0]
+    stat = edited.stat()
+    labels = read_single_channel(edited, (np.uint8,), "labels")
+    write_image(edited, np.roll(labels, 1, axis=1))
+    os.utime(edited, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    with pytest.raises(InputError, match=f"{edited}: not the file `mapsam run` wrote"):
+        labels_from_run(copy, Scene(scene, size=SIZE), "refined")
+
+
+def test_labels_of_another_scene_are_refused(tiny_inputs, tmp_path, capsys):
+    """`run --labels-from DIR` refuses a `mapsam segment` folder made for another room."""
+    scene, ckpt = tiny_inputs
+    labels = tmp_path / "labels"
+    common = ["--size", "80x60", "--device", "cpu"]
+    assert main(["segment", str(scene), "--checkpoint", str(ckpt), "--out", str(labels),
+                 *common]) == 0  # fmt: skip
+    other = tmp_path / "other"
+    write_tiny_scene(other, n=10, size=SIZE)
+    cfg = config(None)
+    cfg.network.labels_from = labels
+    with pytest.raises(InputError, match=f"{labels}: labels of another scene"):
+        run_pipeline([other], tmp_path / "run", cfg)
 
 
 def test_stage_commands_write_the_bytes_of_the_run_stages(tiny_inputs, clean_run, tmp_path):

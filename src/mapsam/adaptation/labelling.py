@@ -24,7 +24,7 @@ from mapsam.io import read_json
 from mapsam.pipeline.executor import ExecutorConfig
 from mapsam.pipeline.layout import METRICS_FILE as PIPELINE_METRICS
 from mapsam.pipeline.layout import SceneRun
-from mapsam.pipeline.stage_dir import is_complete
+from mapsam.pipeline.stage_dir import changed_files, is_complete
 from mapsam.segmentation.checkpoint import load_checkpoint
 from mapsam.segmentation.inference import Labeler
 
@@ -139,6 +139,12 @@ def labels_from_run(run_root: Path, scene: Scene, labels: str) -> Path:
         raise InputError(
             f"{folder}: changed since {run_root}'s metrics were written (a re-run that did not "
             "finish?); finish it with `mapsam run` before adapting on its labels"
+        )
+    changed = changed_files(folder)
+    if changed:
+        raise InputError(
+            f"{changed[0]}: not the file `mapsam run` wrote ({len(changed)} changed since; its "
+            "metrics describe other labels); re-run `mapsam run` on this scene before adapting"
         )
     return folder
 

@@ -35,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.cli.common import open_scene
     from mapsam.cli.segment import print_record, score
     from mapsam.config import from_args
+    from mapsam.data.fingerprint import scene_id
     from mapsam.data.label_import import LabelImportConfig, NetworkFiles, import_labels
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.io import write_json
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     with owned_folder(out, "labels"):
         summary = import_labels(scene, frames, files, out)
-        summary.update(score(scene, frames, out))
+        summary.update(score(scene, frames, out), scene=str(scene.root), scene_id=scene_id(scene))
         write_json(out / SEGMENT_RECORD, summary)
     print_record(
         summary,

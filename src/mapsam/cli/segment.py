@@ -89,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.camera import format_size
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args
+    from mapsam.data.fingerprint import scene_id
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
@@ -110,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
             "working_size": format_size(scene.working_size),
             "every": args.every,
             "scene": str(scene.root),
+            "scene_id": scene_id(scene),
             "frames": len(frames),
             "seconds": seconds,
             "frames_per_second": len(frames) / seconds if seconds > 0 else None,

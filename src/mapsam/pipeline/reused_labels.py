@@ -12,14 +12,13 @@ import hashlib
 from pathlib import Path
 
 from mapsam.camera import format_size
+from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import confidence_path, label_path, read_labels
 from mapsam.data.scannet import Scene
 from mapsam.errors import InputError
 from mapsam.io import read_json
 from mapsam.pipeline.layout import SEGMENT_RECORD
 from mapsam.pipeline.stage_dir import StageDir
-
-"""The summary ``mapsam segment`` writes beside its labels."""
 
 
 def labels_folder(root: Path, scene_name: str) -> Path:
@@ -42,7 +41,13 @@ def reused_labels(root: Path, scene: Scene, ids: list[int]) -> StageDir:
         )
     size = format_size(scene.working_size)
     record = folder / SEGMENT_RECORD
-    written = read_json(record, "segment record").get("working_size") if record.exists() else None
+    made = read_json(record, "segment record") if record.exists() else {}
+    if made.get("scene_id") not in (None, scene_id(scene)):
+        raise InputError(
+            f"{folder}: labels of another scene ({made.get('scene', 'id ' + made['scene_id'])}, "
+            f"id {made['scene_id']}); {scene.root} is id {scene_id(scene)}: segment this scene"
+        )
+    written = made.get("working_size")
     shape = read_labels(folder, ids[0]).shape if ids else None
     if written not in (None, size) or (shape and format_size((shape[1], shape[0])) != size):
         raise InputError(

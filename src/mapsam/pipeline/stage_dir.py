@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Protocol
 
+from mapsam.data.fingerprint import file_blake2b
 from mapsam.errors import InputError
 from mapsam.io import make_dirs, read_json, write_json
 
@@ -35,6 +36,19 @@ def is_complete(folder: str | Path, key: str) -> bool:
     f = Path(folder) / STAGE_FILE
     rec = read_json(f, "stage record") if f.exists() else None
     return rec is not None and rec.get("key") == key and bool(rec.get("complete"))
+
+
+def changed_files(folder: str | Path) -> list[Path]:
+    """The files of a complete stage whose content is not what it recorded when it finished
+    (edited, replaced or gone since); empty for a stage that recorded none."""
+    folder = Path(folder)
+    f = folder / STAGE_FILE
+    content = (read_json(f, "stage record") if f.exists() else {}).get("content", {})
+    return [
+        folder / name
+        for name, digest in content.items()
+        if not (folder / name).is_file() or file_blake2b(folder / name) != digest
+    ]
 
 
 def check_stage_folder(folder: str | Path) -> None:
@@ -192,11 +206,14 @@ class StageDir:
         return dict(self._state["totals"])
 
     def finish(self, summary: dict[str, Any] | None = None) -> dict[str, Any]:
-        """Mark complete with ``summary``; removes stale frames' files (see the module)."""
+        """Mark complete with ``summary``; removes stale frames' files (see the module) and
+        records the content hash of every file it keeps, so that a later edit is found."""
         if self.frame_files is not None:
             for i in self._written - self._done:
                 for f in self.frame_files(i):
                     f.unlink(missing_ok=True)
+            kept = [f for i in sorted(self._done) for f in self.frame_files(i) if f.exists()]
+            self._state["content"] = {str(f.relative_to(self.path)): file_blake2b(f) for f in kept}
         self._written = set(self._done)
         self._state.update(complete=True, summary=summary or {})
         self._write()
