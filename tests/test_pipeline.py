@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import sys
 
@@ -296,7 +297,7 @@ def test_labels_from_a_run_are_found_by_scene_id_not_folder_name(tiny_inputs, cl
     labels = read_single_channel(edited, (np.uint8,), "labels")
     write_image(edited, np.roll(labels, 1, axis=1))
     os.utime(edited, ns=(stat.st_atime_ns, stat.st_mtime_ns))
-    with pytest.raises(InputError, match=f"{edited}: not the file `mapsam run` wrote"):
+    with pytest.raises(InputError, match=re.escape(f"{edited}: not the file `mapsam run` wrote")):
         labels_from_run(copy, Scene(scene, size=SIZE), "refined")
 
 
@@ -311,7 +312,7 @@ def test_labels_of_another_scene_are_refused(tiny_inputs, tmp_path, capsys):
     write_tiny_scene(other, n=10, size=SIZE)
     cfg = config(None)
     cfg.network.labels_from = labels
-    with pytest.raises(InputError, match=f"{labels}: labels of another scene"):
+    with pytest.raises(InputError, match=re.escape(f"{labels}: labels of another scene")):
         run_pipeline([other], tmp_path / "run", cfg)
 
 

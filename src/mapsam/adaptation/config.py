@@ -1,11 +1,13 @@
 """Settings of continual adaptation (``mapsam adapt``) and of the online loop (``mapsam online``).
 
-Defaults are the published ones: the thesis code's fine-tuning (Adam 1e-5, batch 4, 10 epochs,
-no schedule, no weight decay) and, for the sequential mode, Liu et al.'s replay (a buffer of 100
-frames spread evenly over earlier scenes plus 10% of the source set, mixed 1:1 with the current
-scene's frames), with source training's augmentation. The independent mode keeps each
-scene's network half-way between the source and the trained weights (WiSE-FT's default share):
-measured, it kept far more of the source score for a little less gain on the target.
+``mapsam adapt`` runs a named recipe (:data:`RECIPES`), nerfstudio-style: the protocol, batch
+norm, the trained parameters, merging, replay and the crop share that work together, set
+together; a flag given for one of them overrides the recipe. The default, ``bn-domain``, is the
+setting measured best (docs/adaptation.md): every scene from the source model, only batch norm's
+scale and shift trained and kept per domain, so the source domain runs the source network.
+Training otherwise follows the thesis code (Adam, batch 4, 10 epochs, no schedule, no weight
+decay) and, for the sequential recipe, Liu et al.'s replay (a buffer of 100 frames spread over
+earlier scenes plus 10% of the source set, mixed 1:1 with the current scene's frames).
 """
 
 from __future__ import annotations
