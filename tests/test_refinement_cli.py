@@ -102,22 +102,36 @@ def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
     assert spread(list(range(10)), 3) == [0, 4, 9] and spread([5], 3) == [5]
 
 
-def test_bench_refine_guard_counts_the_frames_it_used_and_warns_of_a_no_op(tmp_path, capsys):
-    writer = SceneWriter(tmp_path / "shelf", color_ext="png")
+def test_bench_refine_guard_grows_objects_over_the_scenes_background_and_warns_of_a_no_op(
+    tmp_path, capsys
+):
+    from mapsam.refinement.guard_bench import scene_background
+
     K = np.array([[60.0, 0, 40], [0, 60.0, 30], [0, 0, 1]])
     rgb, _ = render_shapes((80, 60), seed=1)
-    gt = np.full((60, 80), 15, np.uint8)  # shelves behind a box: no wall, floor or ceiling
-    gt[20:40, 30:50] = 29
-    writer.write(Frame(0, rgb, np.full(gt.shape, 1.0, np.float32), np.eye(4), K, K, gt))
-    args = ["bench", "refine-guard", str(tmp_path / "shelf"), "--frames", "3", "--guard-shares",
-            "--json"]  # fmt: skip
+    shelf = np.full((60, 80), 15, np.uint8)  # shelves behind a box: no wall, floor or ceiling
+    shelf[20:40, 30:50] = 29
+    for name, gt in (("shelf", shelf), ("plain", np.full((60, 80), 15, np.uint8))):
+        writer = SceneWriter(tmp_path / name, color_ext="png")
+        writer.write(Frame(0, rgb, np.full(gt.shape, 1.0, np.float32), np.eye(4), K, K, gt))
+    args = ["bench", "refine-guard", str(tmp_path / "shelf"), str(tmp_path / "plain"),
+            "--frames", "3", "--guard-shares", "--json"]  # fmt: skip
     assert main(args) == 0
     captured = capsys.readouterr()
     result = json.loads(captured.out)
-    assert result["frames_requested"] == 3 and result["frames_per_scene"] == {"shelf": 1}
-    assert result["scenes"]["shelf"]["changed_pixels"]["dilate10"] == 0
+    assert result["frames_requested"] == 3
+    assert result["frames_per_scene"] == {"shelf": 1, "plain": 1}
+    per = result["scenes"]["shelf"]
+    assert per["background"] == ["wall", "floor", "shelves", "ceiling"]
+    # the box grew 10 px into the shelves on every side (rounded corners)
+    assert 1000 < per["changed_pixels"]["dilate10"] < 40 * 40 - 20 * 20
+    assert per["dilate10"]["degraded"]["ignore"] < 100
     assert result["warnings"] == [
-        "shelf: dilate10 changed no pixel of its 1 frames (no object borders a wall, floor or "
-        "ceiling); its refined-minus-degraded figure measures no repair"
-    ]
-    assert "warning: shelf: dilate10 changed no pixel" in captured.err
+        f"plain: {d} changed no pixel of its 1 frames"
+        + (" (no object borders the background: wall, floor, shelves, ceiling)" if d == "dilate10"
+           else "")
+        + "; its refined-minus-degraded figure measures no repair"
+        for d in ("down16", "dilate10")
+    ]  # fmt: skip
+    assert "warning: plain: dilate10 changed no pixel" in captured.err
+    assert scene_background([shelf]) == (1, 2, 15, 22) and scene_background([]) == (1, 2, 22)

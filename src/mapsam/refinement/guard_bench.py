@@ -3,14 +3,16 @@
 Refinement should never make good labels worse. This benchmark feeds the refiner labels that
 are nearly right, made from the GT of generated frames in two ways: ``down16`` (downsampled
 16x and upsampled back, nearest: blocky borders) and ``dilate10`` (every object grown by 10 px
-over the wall, floor and ceiling, so the background is a real class, not a hole SAM could fill
-for free). For each scene, a few evaluation frames spread over the scene are refined with the
-guard off and at each ``--guard-shares`` value, at the scene's native size unless ``--size``
-says otherwise; every figure is given under both ``unknown`` rules, and the summary says, per
+over the background, so the background is a real class, not a hole SAM could fill for free).
+The background is wall, floor and ceiling plus the scene's most frequent GT class over the
+frames used (``shelves`` in a shelf bin), so that objects grow in scenes without walls too.
+For each scene, a few evaluation frames spread over the scene are refined with the guard off
+and at each ``--guard-shares`` value, at the scene's native size unless ``--size`` says
+otherwise; every figure is given under both ``unknown`` rules, and the summary says, per
 setting, the mean refined-minus-degraded and how many scenes got worse. The frames come from
 the evaluation split (the first 80% of valid frames), so a scene may give fewer than
 ``--frames``: the record counts those used. A degradation that changes no pixel of a scene
-(``dilate10`` where no object borders a wall, floor or ceiling) is warned about, since its
+(``dilate10`` where no object borders the background) is warned about, since its
 refined-minus-degraded figure then measures nothing the degradation did.
 
     mapsam generate data/near --domain target-A --scenes 2 --frames 30 --seed 7
@@ -23,6 +25,7 @@ import argparse
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,26 +42,41 @@ from mapsam.refinement.refiner import prepare_frame, refine
 from mapsam.refinement.shapes import blocky
 
 BACKGROUND = tuple(nyu40.ID[n] for n in ("wall", "floor", "ceiling"))
-"""Classes the grown objects spread over in ``dilate10``."""
+"""Classes the grown objects spread over in ``dilate10``, with the scene's most frequent one."""
 DOWNSAMPLE = 16
 GROW_PX = 10
 
 
-def dilate_objects(gt: np.ndarray, radius: float = GROW_PX) -> np.ndarray:
-    """``gt`` with every background pixel within ``radius`` px of an object taking the nearest
-    object pixel's class (objects: known classes other than BACKGROUND)."""
-    objects = (gt > 0) & ~np.isin(gt, BACKGROUND)
+def scene_background(gts: list[np.ndarray]) -> tuple[int, ...]:
+    """BACKGROUND and the most frequent known class of ``gts``: what objects grow over."""
+    counts = sum(
+        (np.bincount(gt.ravel(), minlength=nyu40.NUM_CLASSES + 1) for gt in gts),
+        np.zeros(nyu40.NUM_CLASSES + 1, np.int64),
+    )
+    counts[nyu40.UNKNOWN] = 0
+    if not counts.any():
+        return BACKGROUND
+    return tuple(sorted(set(BACKGROUND) | {int(np.argmax(counts))}))
+
+
+def dilate_objects(
+    gt: np.ndarray, radius: float = GROW_PX, background: tuple[int, ...] = BACKGROUND
+) -> np.ndarray:
+    """``gt`` with every ``background`` pixel within ``radius`` px of an object taking the
+    nearest object pixel's class (objects: known classes other than ``background``)."""
+    objects = (gt > 0) & ~np.isin(gt, background)
     if not objects.any():
         return gt.copy()
     dist, (rows, cols) = ndimage.distance_transform_edt(~objects, return_indices=True)
-    grow = np.isin(gt, BACKGROUND) & (dist <= radius)
+    grow = np.isin(gt, background) & (dist <= radius)
     return np.where(grow, gt[rows, cols], gt).astype(np.uint8)
 
 
-DEGRADATIONS = {
-    f"down{DOWNSAMPLE}": lambda gt: blocky(gt, DOWNSAMPLE),
-    f"dilate{GROW_PX}": dilate_objects,
+DEGRADATIONS: dict[str, Callable[[np.ndarray, tuple[int, ...]], np.ndarray]] = {
+    f"down{DOWNSAMPLE}": lambda gt, background: blocky(gt, DOWNSAMPLE),
+    f"dilate{GROW_PX}": lambda gt, background: dilate_objects(gt, GROW_PX, background),
 }
+"""Each takes a GT image and the scene's background classes."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,11 +135,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for d in DEGRADATIONS
         }
         changed = dict.fromkeys(DEGRADATIONS, 0)
-        for i in ids:
-            gt = scene.read_gt(i)
+        gts = {i: scene.read_gt(i) for i in ids}
+        background = scene_background(list(gts.values()))
+        for i, gt in gts.items():
             predictor = prepare_frame(segmenter, scene.read_rgb(i))
             for name, degrade in DEGRADATIONS.items():
-                degraded = degrade(gt)
+                degraded = degrade(gt, background)
                 changed[name] += int((degraded != gt).sum())
                 cms[name]["degraded"].update(degraded, gt)
                 for setting, share in settings.items():
@@ -133,7 +152,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             warnings.append(
                 f"{scene.name}: {name} changed no pixel of its {len(ids)} frames"
                 + (
-                    " (no object borders a wall, floor or ceiling)"
+                    " (no object borders the background: "
+                    + ", ".join(nyu40.NAMES[c] for c in background)
+                    + ")"
                     if name.startswith("dilate")
                     else ""
                 )
@@ -143,6 +164,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         scenes[scene.name] = {
             "frames": ids,
             "size": format_size(scene.working_size),
+            "background": [nyu40.NAMES[c] for c in background],
             "changed_pixels": changed,
             **{d: {k: _scores(cm) for k, cm in per.items()} for d, per in cms.items()},
         }
