@@ -152,6 +152,12 @@ class RefineConfig:
     guard_minor: float = option(
         0.1, "guard: ... and the component makes up at most this share of the mask's pixels"
     )
+    guard_depth: float | None = option(
+        10.0,
+        "guard: a border moves at most this many pixels into another class's component, and "
+        "a component SAM outlined loses to any mask its unclaimed rim this deep (none: "
+        "neither)",
+    )
 
     def __post_init__(self) -> None:
         parse_preset(self.preset)
@@ -170,6 +176,8 @@ class RefineConfig:
                 f"need 0 <= guard_share < guard_whole <= 1, got {self.guard_share}, "
                 f"{self.guard_whole}"
             )
+        if self.guard_depth is not None and not self.guard_depth > 0:
+            raise InputError(f"guard_depth must be > 0 pixels, got {self.guard_depth}")
         if not 0 <= self.guard_minor <= 1:
             raise InputError(f"guard_minor must lie in [0, 1], got {self.guard_minor}")
 

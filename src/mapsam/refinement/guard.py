@@ -26,6 +26,17 @@ Two limits on border moves, since a border move is only plain where SAM does not
 - a mask that took another label than its prompt's class moves no border at all: SAM's object
   under the prompt is mostly a neighbour, so which object it outlines is unclear.
 
+A depth limit (``guard_depth``, in pseudo-label pixels), from real frames, where the pseudo-label is
+right but SAM's outlines of neighbouring objects disagree with it by a strip of a few pixels:
+
+- a border moves at most ``guard_depth`` px into a component (measured from the pseudo-label's
+  edges): a plain correction moves a border a little, a strip deeper inside is a disagreement.
+- a mask that lies around a component (covers at least ``guard_whole`` of it, as the
+  background's mask does when its prompt box spans the image) takes the component's unclaimed
+  rim, that deep, if the component's own mask took its class: SAM, asked about the component,
+  outlined it without the rim, and the mask around it says what the rim is. Without this, a
+  component that any mask covers whole keeps every pixel the pseudo-label gave it.
+
 Otherwise the mask keeps off those pixels, which other masks may paint or the fill labels as
 if no mask covered them. Components are the ones calculated prompting aims at (the class's
 pixels, grouped by the dilation), for either strategy; grid prompts aim at none, so for them
@@ -35,6 +46,7 @@ only the share and swallow rules apply.
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 from mapsam.refinement.components import Component, find_components
 from mapsam.refinement.config import RefineConfig
@@ -45,7 +57,7 @@ from mapsam.refinement.prompts import PlannedPrompt
 class ComponentIndex:
     """Which pseudo-label component holds each pixel, and each component's class and area."""
 
-    def __init__(self, pseudo: np.ndarray, dilation: int) -> None:
+    def __init__(self, pseudo: np.ndarray, dilation: int, depth: float | None = None) -> None:
         comps = find_components(pseudo, dilation)
         self.ids = np.full(pseudo.shape, -1, np.int32)
         for k, comp in enumerate(comps):
@@ -54,8 +66,12 @@ class ComponentIndex:
         self.areas = np.array([c.area for c in comps], np.int64)
         self.swallowable = np.ones(len(comps), bool)
         """False for components their own prompt's mask kept as an object (see the module)."""
+        self.answered = np.zeros(len(comps), bool)
+        """True for components whose own prompt's mask took their class: its outline is SAM's."""
         self.claimed = np.zeros(pseudo.shape, bool)
         """Pixels that their own component's prompt's mask covers: no border moves over them."""
+        self.deep = np.zeros(pseudo.shape, bool) if depth is None else _deeper_than(pseudo, depth)
+        """Pixels farther than ``guard_depth`` from any other label: no border moves over them."""
 
     def id_of(self, comp: Component) -> int:
         xs, ys = comp.coordinates()
@@ -83,13 +99,29 @@ class ComponentIndex:
         other = self.labels != label
         swallowed = _swallowed(of_component, of_mask, cfg) & self.swallowable
         border = (of_component <= cfg.guard_share) & other & ~swallowed & moves_borders
+        if cfg.guard_depth is not None:
+            # a component SAM outlined loses its unclaimed rim to a mask that lies around it
+            around = of_component >= cfg.guard_whole
+            border |= around & other & ~swallowed & self.answered & moves_borders
         guarded = ~border & ~swallowed & other
         ids = self.ids[mask] + 1  # 0: no component
         in_guarded = np.concatenate([[False], guarded])[ids]
         in_border = np.concatenate([[False], border])[ids]
         held = np.zeros_like(mask)
-        held[mask] = in_guarded | (in_border & self.claimed[mask])
+        held[mask] = in_guarded | (in_border & (self.claimed[mask] | self.deep[mask]))
         return held
+
+
+def _deeper_than(labels: np.ndarray, depth: float) -> np.ndarray:
+    """Pixels whose distance to the nearest pixel of another label exceeds ``depth``."""
+    edge = np.zeros(labels.shape, bool)
+    edge[1:] |= labels[1:] != labels[:-1]
+    edge[:-1] |= labels[:-1] != labels[1:]
+    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    if not edge.any():
+        return np.ones(labels.shape, bool)
+    return ndimage.distance_transform_edt(~edge) > depth
 
 
 def _swallowed(of_component: np.ndarray, of_mask: np.ndarray, cfg: RefineConfig) -> np.ndarray:
@@ -102,18 +134,22 @@ def guard_masks(
     plans: list[PlannedPrompt],
     pseudo: np.ndarray,
     cfg: RefineConfig,
+    label_scale: float = 1.0,
 ) -> np.ndarray:
     """The masks as they will be painted (``masks`` itself when nothing is held back); counts
-    each painted mask's held-back pixels in its decision."""
+    each painted mask's held-back pixels in its decision. ``pseudo`` is at the SAM size,
+    ``label_scale`` times the pseudo-label's, in whose pixels ``guard_depth`` counts."""
     if cfg.guard_share is None or not any(d.painted for d in decisions):
         return masks
-    index = ComponentIndex(pseudo, cfg.dilation)
+    depth = None if cfg.guard_depth is None else cfg.guard_depth * label_scale
+    index = ComponentIndex(pseudo, cfg.dilation, depth)
     for mask, decision, plan in zip(masks, decisions, plans, strict=True):
         # a voted label is SAM's evidence about the component it was aimed at
         if plan.component is not None and decision.painted and not plan.direct:
             k = index.id_of(plan.component)
             own = decision.label == plan.label
             index.swallowable[k] = not own and bool(index.swallowed(mask, cfg)[k])
+            index.answered[k] = own
             index.claim(plan.component, mask)
     out = masks
     for i, (decision, plan) in enumerate(zip(decisions, plans, strict=True)):

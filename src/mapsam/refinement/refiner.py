@@ -173,7 +173,7 @@ def refine(
     batch = predictor.predict([p.prompt for p in plans])
     t2 = time.perf_counter()
     decisions = decide(batch, plans, pseudo_sam, cfg)
-    masks = guard_masks(batch.masks, decisions, plans, pseudo_sam, cfg)
+    masks = guard_masks(batch.masks, decisions, plans, pseudo_sam, cfg, size[0] / pseudo.shape[1])
     painted, winner = paint(masks, decisions, paint_order(decisions, plans), pseudo_sam.shape)
     labels = fill_uncovered(painted, winner >= 0, pseudo_sam, options.fill)
     labels = resize_labels(labels, _size_of(pseudo))
