@@ -461,30 +461,37 @@ def test_guard_still_lets_masks_fix_wrong_blobs_and_moved_borders():
         RefineConfig(guard_share=0.95)
 
 
-def test_guard_depth_trims_the_rim_an_objects_own_mask_leaves_out():
+def test_guard_rim_trims_the_rim_an_objects_own_mask_leaves_out():
     """On real frames the background's mask covers every object, so no border moved."""
     truth = np.full((40, 40), WALL, np.uint8)
     truth[10:30, 10:30] = TABLE
     pseudo = truth.copy()
-    pseudo[7:33, 7:33] = TABLE  # the box grown 3 px over the wall, as a coarse map renders it
+    pseudo[7:33, 7:33] = TABLE  # the table grown 3 px over the wall, as a coarse map renders it
     # the wall's prompt box spans the image, so its mask covers everything (as on real
-    # frames); the box's own mask outlines the true box
+    # frames); the table's own mask outlines the true table
     table = {WALL: np.ones(truth.shape, bool), TABLE: truth == TABLE}
-    # without guard_depth the wall mask, covering the whole component, moves no border
-    kept, _ = run(pseudo, scripted(table), preset="erd", guard_depth=None)
+    # without guard_rim the wall mask, covering the whole component, moves no border
+    kept, _ = run(pseudo, scripted(table), preset="erd", guard_rim=None)
     np.testing.assert_array_equal(kept.labels, pseudo)
-    trimmed, _ = run(pseudo, scripted(table), preset="erd")  # default: 10 px
+    trimmed, _ = run(pseudo, scripted(table), preset="erd", guard_rim=10)
     np.testing.assert_array_equal(trimmed.labels, truth)
-    # only the rim within guard_depth of the pseudo-label's edge moves (rows 7-8 of 7-9)
-    shallow, _ = run(pseudo, scripted(table), preset="erd", guard_depth=1)
+    # only the rim within guard_rim of the pseudo-label's edge moves: by default 1 px, the
+    # pseudo-label's edge and the pixel inside it (rows 7-8 of 7-9)
+    shallow, _ = run(pseudo, scripted(table), preset="erd")
     assert (shallow.labels[7:9, 15] == WALL).all() and shallow.labels[9, 15] == TABLE
-    # a border move, too, goes at most guard_depth px into the component
+    with pytest.raises(InputError, match="guard_rim"):
+        RefineConfig(guard_rim=0)
+
+
+def test_guard_depth_limits_how_far_a_border_moves():
+    truth = np.full((40, 40), WALL, np.uint8)
+    truth[10:30, 10:30] = TABLE
     bled = truth.copy()
     bled[10:30, 2:10] = TABLE  # 8 columns of wall labelled table: 2/7 of the component
     table = {WALL: truth == WALL, TABLE: truth == TABLE}
     res, _ = run(bled, scripted(table), preset="erd", guard_depth=4)
     assert (res.labels[15:25, 2:7] == WALL).all() and (res.labels[15:25, 7:10] == TABLE).all()
-    res, _ = run(bled, scripted(table), preset="erd")
+    res, _ = run(bled, scripted(table), preset="erd")  # default: any depth
     np.testing.assert_array_equal(res.labels, truth)
     with pytest.raises(InputError, match="guard_depth"):
         RefineConfig(guard_depth=0)

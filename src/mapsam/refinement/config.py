@@ -153,10 +153,14 @@ class RefineConfig:
         0.1, "guard: ... and the component makes up at most this share of the mask's pixels"
     )
     guard_depth: float | None = option(
-        10.0,
-        "guard: a border moves at most this many pixels into another class's component, and "
-        "a component SAM outlined loses to any mask its unclaimed rim this deep (none: "
-        "neither)",
+        None,
+        "guard: a border moves at most this many pseudo-label pixels into another class's "
+        "component (none: any depth)",
+    )
+    guard_rim: float | None = option(
+        1.0,
+        "guard: a mask around a component that SAM outlined takes the component's unclaimed "
+        "rim this many pseudo-label pixels deep (none: off)",
     )
 
     def __post_init__(self) -> None:
@@ -176,8 +180,10 @@ class RefineConfig:
                 f"need 0 <= guard_share < guard_whole <= 1, got {self.guard_share}, "
                 f"{self.guard_whole}"
             )
-        if self.guard_depth is not None and not self.guard_depth > 0:
-            raise InputError(f"guard_depth must be > 0 pixels, got {self.guard_depth}")
+        for name in ("guard_depth", "guard_rim"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise InputError(f"{name} must be > 0 pixels, got {value}")
         if not 0 <= self.guard_minor <= 1:
             raise InputError(f"guard_minor must lie in [0, 1], got {self.guard_minor}")
 

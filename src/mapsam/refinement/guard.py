@@ -26,14 +26,15 @@ Two limits on border moves, since a border move is only plain where SAM does not
 - a mask that took another label than its prompt's class moves no border at all: SAM's object
   under the prompt is mostly a neighbour, so which object it outlines is unclear.
 
-A depth limit (``guard_depth``, in pseudo-label pixels), from real frames, where the pseudo-label is
+Limits in pseudo-label pixels, from real frames, where the pseudo-label is
 right but SAM's outlines of neighbouring objects disagree with it by a strip of a few pixels:
 
-- a border moves at most ``guard_depth`` px into a component (measured from the pseudo-label's
-  edges): a plain correction moves a border a little, a strip deeper inside is a disagreement.
-- a mask that lies around a component (covers at least ``guard_whole`` of it, as the
-  background's mask does when its prompt box spans the image) takes the component's unclaimed
-  rim, that deep, if the component's own mask took its class: SAM, asked about the component,
+- with ``guard_depth`` (off by default), a border moves at most that many px into a component
+  (from the pseudo-label's edges): a plain correction moves a border a little.
+- with ``guard_rim`` (1 px by default), a mask that lies around a component (covers at least
+  ``guard_whole`` of it, as the background's mask does when its prompt box spans the image)
+  takes the component's unclaimed rim, ``guard_rim`` px deep, if the component's own mask
+  took its class: SAM, asked about the component,
   outlined it without the rim, and the mask around it says what the rim is. Without this, a
   component that any mask covers whole keeps every pixel the pseudo-label gave it.
 
@@ -57,7 +58,13 @@ from mapsam.refinement.prompts import PlannedPrompt
 class ComponentIndex:
     """Which pseudo-label component holds each pixel, and each component's class and area."""
 
-    def __init__(self, pseudo: np.ndarray, dilation: int, depth: float | None = None) -> None:
+    def __init__(
+        self,
+        pseudo: np.ndarray,
+        dilation: int,
+        depth: float | None = None,
+        rim: float | None = None,
+    ) -> None:
         comps = find_components(pseudo, dilation)
         self.ids = np.full(pseudo.shape, -1, np.int32)
         for k, comp in enumerate(comps):
@@ -70,8 +77,11 @@ class ComponentIndex:
         """True for components whose own prompt's mask took their class: its outline is SAM's."""
         self.claimed = np.zeros(pseudo.shape, bool)
         """Pixels that their own component's prompt's mask covers: no border moves over them."""
-        self.deep = np.zeros(pseudo.shape, bool) if depth is None else _deeper_than(pseudo, depth)
+        self.deep = _deeper_than(pseudo, depth)
         """Pixels farther than ``guard_depth`` from any other label: no border moves over them."""
+        self.rim = rim
+        self.past_rim = _deeper_than(pseudo, rim)
+        """Pixels farther than ``guard_rim`` from any other label: no rim is taken there."""
 
     def id_of(self, comp: Component) -> int:
         xs, ys = comp.coordinates()
@@ -99,21 +109,31 @@ class ComponentIndex:
         other = self.labels != label
         swallowed = _swallowed(of_component, of_mask, cfg) & self.swallowable
         border = (of_component <= cfg.guard_share) & other & ~swallowed & moves_borders
-        if cfg.guard_depth is not None:
-            # a component SAM outlined loses its unclaimed rim to a mask that lies around it
-            around = of_component >= cfg.guard_whole
-            border |= around & other & ~swallowed & self.answered & moves_borders
-        guarded = ~border & ~swallowed & other
+        # a component SAM outlined loses its unclaimed rim to a mask that lies around it
+        around = of_component >= cfg.guard_whole
+        rim = around & other & ~swallowed & ~border & self.answered & moves_borders
+        if self.rim is None:
+            rim[:] = False
+        guarded = ~border & ~swallowed & ~rim & other
         ids = self.ids[mask] + 1  # 0: no component
         in_guarded = np.concatenate([[False], guarded])[ids]
         in_border = np.concatenate([[False], border])[ids]
+        in_rim = np.concatenate([[False], rim])[ids]
+        claimed = self.claimed[mask]
         held = np.zeros_like(mask)
-        held[mask] = in_guarded | (in_border & (self.claimed[mask] | self.deep[mask]))
+        held[mask] = (
+            in_guarded
+            | (in_border & (claimed | self.deep[mask]))
+            | (in_rim & (claimed | self.past_rim[mask]))
+        )
         return held
 
 
-def _deeper_than(labels: np.ndarray, depth: float) -> np.ndarray:
-    """Pixels whose distance to the nearest pixel of another label exceeds ``depth``."""
+def _deeper_than(labels: np.ndarray, depth: float | None) -> np.ndarray:
+    """Pixels whose distance to the nearest pixel of another label exceeds ``depth`` (None:
+    none)."""
+    if depth is None:
+        return np.zeros(labels.shape, bool)
     edge = np.zeros(labels.shape, bool)
     edge[1:] |= labels[1:] != labels[:-1]
     edge[:-1] |= labels[:-1] != labels[1:]
@@ -141,8 +161,8 @@ def guard_masks(
     ``label_scale`` times the pseudo-label's, in whose pixels ``guard_depth`` counts."""
     if cfg.guard_share is None or not any(d.painted for d in decisions):
         return masks
-    depth = None if cfg.guard_depth is None else cfg.guard_depth * label_scale
-    index = ComponentIndex(pseudo, cfg.dilation, depth)
+    depth, rim = (None if d is None else d * label_scale for d in (cfg.guard_depth, cfg.guard_rim))
+    index = ComponentIndex(pseudo, cfg.dilation, depth, rim)
     for mask, decision, plan in zip(masks, decisions, plans, strict=True):
         # a voted label is SAM's evidence about the component it was aimed at
         if plan.component is not None and decision.painted and not plan.direct:
