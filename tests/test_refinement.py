@@ -483,6 +483,23 @@ def test_guard_rim_trims_the_rim_an_objects_own_mask_leaves_out():
         RefineConfig(guard_rim=0)
 
 
+def test_guard_rim_counts_pseudo_label_pixels_at_another_sam_size():
+    truth = np.full((40, 40), WALL, np.uint8)
+    truth[10:30, 10:30] = TABLE
+    pseudo = truth.copy()
+    pseudo[7:33, 7:33] = TABLE  # a 3 px rim: 6 px at the SAM size below
+    table = {WALL: np.ones(truth.shape, bool), TABLE: truth == TABLE}
+    twice = np.ones((2, 2), np.uint8)
+
+    def respond(prompt: Prompt, size: tuple[int, int]) -> tuple[np.ndarray, float]:
+        x, y = anchor(prompt)
+        return np.kron(table[int(np.kron(pseudo, twice)[y, x])], twice).astype(bool), 0.9
+
+    cfg = RefineConfig(preset="erd", sam_size=(80, 80), guard_rim=3)
+    res = refine_image(ScriptedSegmenter(respond), rgb_for(np.kron(pseudo, twice)), pseudo, cfg)
+    np.testing.assert_array_equal(res.labels, truth)
+
+
 def test_guard_depth_limits_how_far_a_border_moves():
     truth = np.full((40, 40), WALL, np.uint8)
     truth[10:30, 10:30] = TABLE
