@@ -461,6 +461,59 @@ def test_guard_still_lets_masks_fix_wrong_blobs_and_moved_borders():
         RefineConfig(guard_share=0.95)
 
 
+def test_guard_rim_trims_the_rim_an_objects_own_mask_leaves_out():
+    """On real frames the background's mask covers every object, so no border moved."""
+    truth = np.full((40, 40), WALL, np.uint8)
+    truth[10:30, 10:30] = TABLE
+    pseudo = truth.copy()
+    pseudo[7:33, 7:33] = TABLE  # the table grown 3 px over the wall, as a coarse map renders it
+    # the wall's prompt box spans the image, so its mask covers everything (as on real
+    # frames); the table's own mask outlines the true table
+    table = {WALL: np.ones(truth.shape, bool), TABLE: truth == TABLE}
+    # without guard_rim the wall mask, covering the whole component, moves no border
+    kept, _ = run(pseudo, scripted(table), preset="erd", guard_rim=None)
+    np.testing.assert_array_equal(kept.labels, pseudo)
+    trimmed, _ = run(pseudo, scripted(table), preset="erd", guard_rim=10)
+    np.testing.assert_array_equal(trimmed.labels, truth)
+    # only the rim within guard_rim of the pseudo-label's edge moves: by default 1 px, the
+    # pseudo-label's edge and the pixel inside it (rows 7-8 of 7-9)
+    shallow, _ = run(pseudo, scripted(table), preset="erd")
+    assert (shallow.labels[7:9, 15] == WALL).all() and shallow.labels[9, 15] == TABLE
+    with pytest.raises(InputError, match="guard_rim"):
+        RefineConfig(guard_rim=0)
+
+
+def test_guard_rim_counts_pseudo_label_pixels_at_another_sam_size():
+    truth = np.full((40, 40), WALL, np.uint8)
+    truth[10:30, 10:30] = TABLE
+    pseudo = truth.copy()
+    pseudo[7:33, 7:33] = TABLE  # a 3 px rim: 6 px at the SAM size below
+    table = {WALL: np.ones(truth.shape, bool), TABLE: truth == TABLE}
+    twice = np.ones((2, 2), np.uint8)
+
+    def respond(prompt: Prompt, size: tuple[int, int]) -> tuple[np.ndarray, float]:
+        x, y = anchor(prompt)
+        return np.kron(table[int(np.kron(pseudo, twice)[y, x])], twice).astype(bool), 0.9
+
+    cfg = RefineConfig(preset="erd", sam_size=(80, 80), guard_rim=3)
+    res = refine_image(ScriptedSegmenter(respond), rgb_for(np.kron(pseudo, twice)), pseudo, cfg)
+    np.testing.assert_array_equal(res.labels, truth)
+
+
+def test_guard_depth_limits_how_far_a_border_moves():
+    truth = np.full((40, 40), WALL, np.uint8)
+    truth[10:30, 10:30] = TABLE
+    bled = truth.copy()
+    bled[10:30, 2:10] = TABLE  # 8 columns of wall labelled table: 2/7 of the component
+    table = {WALL: truth == WALL, TABLE: truth == TABLE}
+    res, _ = run(bled, scripted(table), preset="erd", guard_depth=4)
+    assert (res.labels[15:25, 2:7] == WALL).all() and (res.labels[15:25, 7:10] == TABLE).all()
+    res, _ = run(bled, scripted(table), preset="erd")  # default: any depth
+    np.testing.assert_array_equal(res.labels, truth)
+    with pytest.raises(InputError, match="guard_depth"):
+        RefineConfig(guard_depth=0)
+
+
 def test_confidence_gating_lets_sam_change_only_unsure_pixels():
     truth = room()
     pseudo = truth.copy()
