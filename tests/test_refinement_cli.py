@@ -75,7 +75,8 @@ def test_refine_rejects_bad_pseudo_labels_and_a_missing_model(scene, tmp_path, c
 
 
 def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
-    from mapsam.refinement.guard_bench import BACKGROUND, dilate_objects, spread
+    from mapsam.data.selection import spread
+    from mapsam.refinement.guard_bench import BACKGROUND, dilate_objects
 
     root, gts = scene
     args = ["bench", "refine-guard", str(root / "scene"), "--frames", "1", "--guard-shares",

@@ -35,7 +35,7 @@ from scipy import ndimage
 from mapsam import labels as nyu40
 from mapsam.camera import format_size, parse_size
 from mapsam.data.scannet import Scene
-from mapsam.data.selection import select_frames
+from mapsam.data.selection import select_frames, spread
 from mapsam.evaluation import THESIS_RULE, ConfusionMatrix
 from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
 from mapsam.refinement.refiner import prepare_frame, refine
@@ -101,13 +101,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--threads", type=int, default=None, help="onnxruntime threads")
     parser.add_argument("--model-dir", default=None, help="model cache root (see mapsam refine)")
-
-
-def spread(ids: list[int], count: int) -> list[int]:
-    """``count`` ids evenly spread over ``ids`` (all of them when there are fewer)."""
-    if len(ids) <= count:
-        return list(ids)
-    return [ids[round(k * (len(ids) - 1) / max(count - 1, 1))] for k in range(count)]
 
 
 def _scores(cm: ConfusionMatrix) -> dict[str, float]:
