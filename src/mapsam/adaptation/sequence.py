@@ -51,8 +51,9 @@ from mapsam.segmentation.bn_domains import (
     BNState,
     apply_bn_state,
     bn_state,
-    domain_parameters,
+    domain_rates,
     scene_domain,
+    train_domain_only,
     using_bn,
 )
 from mapsam.segmentation.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
@@ -148,11 +149,8 @@ class AdaptRun:
         return dataclasses.replace(cfg.train, freeze_bn=cfg.bn == "frozen", lr=lr)
 
     def learning_rates(self) -> dict[str, float]:
-        """The decoder head's own learning rate under ``--train-params bn-head``."""
-        if self.cfg.train_params != "bn-head":
-            return {}
-        bn = set(domain_parameters(self.model, "bn"))
-        return {p: self.cfg.head_lr for p in self.params if p not in bn}
+        """``--bn-lr`` and, under ``--train-params bn-head``, the decoder head's own rate."""
+        return domain_rates(self.model, self.params, self.cfg.bn_lr, self.cfg.head_lr)
 
     def labels_for(self, k: int, scene: Scene, weights: Path, round_: int) -> Path:
         """Scene ``k``'s label folder for round ``round_``: the first from ``--labels-from`` or
@@ -325,11 +323,7 @@ def adapt_sequence(
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(checkpoint, device=device)
     model = ckpt.model
-    kept = "none" if cfg.train_params == "all" else cfg.train_params
-    params = domain_parameters(model, kept)
-    if params:  # only a domain's own parameters train: nothing the source domain uses moves
-        for name, p in model.named_parameters():
-            p.requires_grad_(name in params)
+    params = train_domain_only(model, cfg.train_params)
     source_train = recorded_scenes(source_train, ckpt.config, "scenes")
     source_val = recorded_scenes(source_val, ckpt.config, "val_scenes")
     sources = [read(d) for d in source_train]
@@ -395,9 +389,14 @@ def adapt_sequence(
 
 
 def save_model(
-    path: Path, model: nn.Module, backbone: str, config: dict, domains: dict[str, BNState]
+    path: Path,
+    model: nn.Module,
+    backbone: str,
+    config: dict,
+    domains: dict[str, BNState],
+    metrics: dict | None = None,
 ) -> Path:
     """The adapted network as ``segment``/``run``/``online`` take it: the model's own (source)
     batch-norm statistics in its weights, the adapted ones per domain beside them."""
-    save_checkpoint(path, model, backbone, {"adapt": config}, bn_domains=domains)
+    save_checkpoint(path, model, backbone, {"adapt": config}, metrics, bn_domains=domains)
     return path

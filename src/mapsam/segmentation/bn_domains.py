@@ -55,6 +55,27 @@ def domain_parameters(model: nn.Module, kept: DomainParams) -> list[str]:
     return names
 
 
+def train_domain_only(model: nn.Module, train_params: str) -> list[str]:
+    """The parameters each domain keeps its own of under ``train_params`` (``all``: none, every
+    weight shared and trained), and, when there are some, only those left trainable: so
+    nothing the source domain uses moves (``mapsam adapt`` and ``mapsam online``)."""
+    params = domain_parameters(model, "none" if train_params == "all" else train_params)
+    if params:
+        for name, p in model.named_parameters():
+            p.requires_grad_(name in params)
+    return params
+
+
+def domain_rates(
+    model: nn.Module, params: Sequence[str], bn_lr: float, head_lr: float
+) -> dict[str, float]:
+    """Learning rates of the per-domain ``params``: ``bn_lr`` for batch norm's scale and
+    shift, ``head_lr`` for the decoder head's (the whole network's rate barely moves so few
+    weights)."""
+    bn = set(domain_parameters(model, "bn"))
+    return {p: bn_lr if p in bn else head_lr for p in params}
+
+
 def bn_state(model: nn.Module, params: Sequence[str] = ()) -> BNState:
     """Copies of every batch-norm running statistic and of the parameters named ``params``
     (see :func:`domain_parameters`), keyed as in ``model.state_dict()``."""
