@@ -16,7 +16,7 @@ from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.rosbag import BagSource
 from mapsam.mapping import MapConfig
-from mapsam.segmentation.checkpoint import save_checkpoint
+from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 from mapsam.segmentation.config import TrainConfig
 from mapsam.segmentation.model import build_model
 
@@ -91,7 +91,7 @@ def test_swapped_weights_are_the_trained_ones_and_interleaved_is_repeatable(stre
     def run() -> OnlineLoop:
         torch.manual_seed(0)
         model = build_model("mobilenet_v3_large", pretrained=False)
-        cfg = loop_config(background=False, round_steps=1)
+        cfg = loop_config(background=False, round_steps=1, train_params="all")
         loop = OnlineLoop(model, None, cfg, MapConfig(voxel_size=0.1))
         before = {k: v.clone() for k, v in model.state_dict().items()}
         for f in frames:
@@ -113,6 +113,60 @@ def test_swapped_weights_are_the_trained_ones_and_interleaved_is_repeatable(stre
         assert torch.equal(x, y), f"live model lacks the trained {k}"
 
 
+def test_per_domain_rounds_leave_the_source_tensors_and_swap_the_domain_set_in(stream):
+    from mapsam.segmentation.bn_domains import bn_state, domain_parameters
+
+    scene_dir, *_ = stream
+    frames = list(Scene(scene_dir, size=SIZE))[:9]
+    torch.manual_seed(0)
+    model = build_model("mobilenet_v3_large", pretrained=False)
+    source = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = loop_config(background=False, round_steps=2, eval_every=1, bn_lr=0.05)
+    assert cfg.train_params == "bn", "per-domain batch norm is the default"
+    loop = OnlineLoop(model, None, cfg, MapConfig(voxel_size=0.1), domain="target-B")
+    for f in frames:
+        loop.push(f)
+    status = loop.close()
+    assert status.rounds_done >= 1 and status.model_swaps == status.rounds_done
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, source[k]), f"the live model's own {k} moved"
+    params = set(domain_parameters(model, "bn"))
+    trained = dict(loop.trainer.model.named_parameters())
+    assert {n for n, p in trained.items() if p.requires_grad} == params
+    assert all(torch.equal(p, source[n]) for n, p in trained.items() if n not in params)
+    held = loop.bn_domains["target-B"]
+    assert set(held) == set(bn_state(model, sorted(params)))
+    assert any(not torch.equal(held[n], source[n]) for n in params), "the round trained nothing"
+    # The live Labeler applies the domain's set; the source Labeler is the same object without
+    # it. (This untrained network gives every pixel one class, so its outputs tell them apart.)
+    assert loop.source.model is loop.model
+    live, own = loop.labeler.predict(frames[-1].rgb), loop.source.predict(frames[-1].rgb)
+    assert not torch.allclose(live.probs, own.probs)
+    assert torch.equal(loop.source.predict(frames[-1].rgb).probs, own.probs), "set not undone"
+    # Both models were scored on the same frames; before the first round they are one network.
+    assert status.scored_frames == len(loop.scored) == len(frames)
+    assert status.miou is not None and status.source_miou is not None
+    first = loop.scored[0]
+    assert first.index == 0 and np.array_equal(first.live.matrix, first.source.matrix)
+
+
+def test_last_part_sums_the_matrices_of_the_stream_s_last_third():
+    from mapsam.adaptation.online import ScoredFrame, last_part
+    from mapsam.evaluation import ConfusionMatrix
+
+    gt = np.array([[1, 2]], np.uint8)
+
+    def frame(i: int, live: list[int]) -> dict:
+        cm = ConfusionMatrix().update(np.array([live], np.uint8), gt)
+        return ScoredFrame(i, cm, ConfusionMatrix().update(np.array([[1, 1]], np.uint8), gt))
+
+    scored = [frame(0, [2, 2]).to_dict(), frame(7, [1, 2]).to_dict(), frame(8, [1, 2]).to_dict()]
+    part = last_part(scored, frames=9)
+    assert part["from_frame"] == 6 and part["scored_frames"] == 2
+    assert part["live"] == 100 and part["source"] == 25 and part["gain"] == 75
+    assert last_part(scored[:1], frames=9)["live"] is None
+
+
 def test_cli_online_over_a_scene_with_refined_labels(stream, tmp_path, capsys):
     scene_dir, _, _, ckpt = stream
     args = [
@@ -129,6 +183,23 @@ def test_cli_online_over_a_scene_with_refined_labels(stream, tmp_path, capsys):
     assert status["frames_in"] == 12 and status["keyframes"] == 3 and status["rounds_done"] >= 1
     assert record["config"]["online"]["labels"] == "refined"
     assert (tmp_path / "out" / "model.pt").is_file() and (tmp_path / "out" / "mesh.ply").is_file()
+    assert "(source " in out, "the status line shows the source model's mIoU beside the live one"
+    # Frames 0 (the first with GT) and 10 are scored, both models, with their matrices.
+    assert [s["frame"] for s in record["scored"]] == [0, 10] and status["source_miou"] is not None
+    assert {"live_miou", "source_miou", "live", "source"} <= set(record["scored"][0])
+    assert record["last_third"]["from_frame"] == 8 and record["last_third"]["scored_frames"] == 1
+    # model.pt is saved as `mapsam adapt` saves it: the source weights, the domain's set beside.
+    adapted, start = load_checkpoint(tmp_path / "out" / "model.pt"), load_checkpoint(ckpt)
+    assert record["domain"] == "target-B" and set(adapted.bn_domains) == {"target-B"}
+    assert "classifier.4.weight" not in adapted.bn_domains["target-B"]
+    for k, v in adapted.model.state_dict().items():
+        assert torch.equal(v, start.model.state_dict()[k]), k
+    # Given as --checkpoint, it goes on from the domain's set.
+    again = [*args[:3], str(tmp_path / "out" / "model.pt"), "--out", str(tmp_path / "again"),
+             *args[6:], "--labels", "pseudo", "--max-frames", "3"]  # fmt: skip
+    assert main(again) == 0
+    record = json.loads((tmp_path / "again" / "online.json").read_text())
+    assert record["started_from"] == "target-B"
 
 
 def test_cli_online_over_a_bag(stream, tmp_path, capsys):
@@ -142,6 +213,7 @@ def test_cli_online_over_a_bag(stream, tmp_path, capsys):
     assert main(args) == 0
     status = json.loads((tmp_path / "out" / "online.json").read_text())["status"]
     assert status["frames_in"] == 8 and status["rounds_done"] >= 1 and status["miou"] is None
+    assert set(load_checkpoint(tmp_path / "out" / "model.pt").bn_domains) == {"online"}
     assert main([*args[:1], str(tmp_path / "missing.bag"), *args[2:]]) == 2
     assert "missing.bag: bag not found" in capsys.readouterr().err
 

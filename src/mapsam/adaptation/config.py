@@ -14,7 +14,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from mapsam.camera import Size
 from mapsam.config import option
@@ -23,6 +23,7 @@ from mapsam.errors import InputError
 from mapsam.mapping.config import MapConfig
 from mapsam.refinement.backends import SegmenterConfig
 from mapsam.refinement.config import RefineConfig
+from mapsam.segmentation.bn_domains import SOURCE
 from mapsam.segmentation.config import AugmentConfig, TrainConfig
 
 LabelSource = Literal["refined", "pseudo"]
@@ -101,6 +102,13 @@ RECIPE_FIELDS = ("mode", "bn", "train_params", "merge", "mix", "crop")
 """The settings a recipe sets; a flag given for one of them overrides the recipe's."""
 
 
+BN_LR_HELP = (
+    "learning rate of batch norm's scale and shift when only per-domain parameters train "
+    "(TENT's Adam 1e-3; the whole network's 1e-5 barely moves so few weights)"
+)
+HEAD_LR_HELP = "learning rate of the decoder head under --train-params bn-head"
+
+
 def _recipe_help() -> str:
     return "; ".join(f"{name}: {r.summary}" for name, r in RECIPES.items())
 
@@ -132,12 +140,8 @@ class AdaptConfig:
         "(both need --bn domain and no replay, so nothing the source domain uses changes); "
         "default: the recipe's",
     )
-    bn_lr: float = option(
-        1e-3,
-        "learning rate of batch norm's scale and shift when only per-domain parameters train "
-        "(TENT's Adam 1e-3; the whole network's 1e-5 barely moves so few weights)",
-    )
-    head_lr: float = option(1e-4, "learning rate of the decoder head under --train-params bn-head")
+    bn_lr: float = option(1e-3, BN_LR_HELP)
+    head_lr: float = option(1e-4, HEAD_LR_HELP)
     merge: float | None = option(
         None,
         "share of the way from a scene's starting weights to its trained ones that the adapted "
@@ -242,7 +246,23 @@ class OnlineConfig:
     background: bool = option(
         True, "train in a background thread (off: interleaved, each round runs inside push)"
     )
-    eval_every: int = option(10, "score the live model on every k-th frame that has GT")
+    eval_every: int = option(
+        10, "score the live and the source model on every k-th frame that has GT"
+    )
+    train_params: TrainedParams = option(
+        "bn",
+        "which weights the rounds train: all (the live model takes every trained weight, at "
+        "--lr); bn = only batch norm's scale and shift, bn-head = those and the decoder head, "
+        "kept as the stream's domain's own set beside the source's (the live model's own "
+        "weights stay the source's; as `mapsam adapt`'s default recipe)",
+    )
+    bn_lr: float = option(1e-3, BN_LR_HELP)
+    head_lr: float = option(1e-4, HEAD_LR_HELP)
+    domain: str = option(
+        "online",
+        "the domain a bag's stream adapts and model.pt stores its set under (a scene folder's "
+        "is its own: the domain of its mapsam.json, else its folder name)",
+    )
     train: TrainConfig = field(default_factory=_adapt_train)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -258,6 +278,14 @@ class OnlineConfig:
         bad = [f"{k} {v}" for k, v in periods.items() if v < 1]
         if bad:
             raise InputError(f"{', '.join(bad)}: must be >= 1")
+        if self.train_params not in get_args(TrainedParams):
+            raise InputError(
+                f"train_params {self.train_params!r}: one of {', '.join(get_args(TrainedParams))}"
+            )
+        if not self.domain or self.domain == SOURCE:
+            raise InputError(
+                f"domain {self.domain!r}: the stream needs a name of its own (not {SOURCE!r})"
+            )
         return self
 
 

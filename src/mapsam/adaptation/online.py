@@ -4,9 +4,16 @@
 into the semantic map, and on keyframes ray casts the map and refines the pseudo-label with SAM
 into a training label. Every N frames a training round (a few optimizer steps on the keyframes
 gathered so far) starts on the trainer's own copy of the network, in a background thread, so
-``push`` never waits for it; when a round ends its weights are swapped into the live model at
-the start of the next ``push``. With ``background=False`` a round runs inside ``push`` instead
-(interleaved: slower intake, but the same result on every run).
+``push`` never waits for it; when a round ends, what it trained is swapped in at the start of
+the next ``push``. With ``background=False`` a round runs inside ``push`` instead (interleaved:
+slower intake, but the same result on every run).
+
+As ``mapsam adapt``'s default recipe, a round trains only the stream's domain's own parameters
+(``train_params`` bn or bn-head, :mod:`mapsam.segmentation.bn_domains`): the live model's own
+tensors stay the source's, and the domain's set is what a round hands over and what the live
+Labeler applies at inference. So the source network runs on every scored GT frame beside the
+live one at the cost of one forward pass, with no second copy, and the gain is measured on the
+same frames.
 """
 
 from __future__ import annotations
@@ -27,6 +34,13 @@ from mapsam.data.frame import Frame
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.mapping import MapConfig, SemanticMap
 from mapsam.refinement import RefineConfig, refine_image
+from mapsam.segmentation.bn_domains import (
+    BNState,
+    apply_bn_state,
+    bn_state,
+    domain_rates,
+    train_domain_only,
+)
 from mapsam.segmentation.dataset import training_pair
 from mapsam.segmentation.inference import Labeler
 from mapsam.segmentation.train import class_weights, make_optimizer, train_mode, train_step
@@ -50,6 +64,8 @@ class OnlineStatus:
     scored_frames: int = 0
     miou: float | None = None
     """mIoU (%) of the live model over the GT frames scored so far (every eval_every-th)."""
+    source_miou: float | None = None
+    """mIoU (%) of the source model (the starting network) over the same frames."""
 
     def line(self) -> str:
         parts = [
@@ -60,28 +76,95 @@ class OnlineStatus:
         ]
         if self.last_loss is not None:
             parts.append(f"loss {self.last_loss:.3f}")
-        if self.miou is not None:
-            parts.append(f"mIoU {self.miou:.1f}")
+        if self.miou is not None and self.source_miou is not None:
+            parts.append(f"mIoU {self.miou:.1f} (source {self.source_miou:.1f})")
         return " | ".join(parts)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
+@dataclass
+class ScoredFrame:
+    """One scored GT frame: its position in the stream and both models' confusion matrices."""
+
+    index: int
+    live: ConfusionMatrix
+    source: ConfusionMatrix
+
+    def to_dict(self) -> dict[str, Any]:
+        """Both scores, and the matrices as [gt, predicted, pixels] triples (the nonzero
+        cells), so that the mIoU over any part of the stream can be summed up again."""
+        return {
+            "frame": self.index,
+            "live_miou": 100 * self.live.miou,
+            "source_miou": 100 * self.source.miou,
+            "live": _cells(self.live),
+            "source": _cells(self.source),
+        }
+
+
+def _cells(cm: ConfusionMatrix) -> list[list[int]]:
+    gt, pred = np.nonzero(cm.matrix)
+    return [[int(g), int(p), int(cm.matrix[g, p])] for g, p in zip(gt, pred, strict=True)]
+
+
+def from_cells(cells: list[list[int]]) -> ConfusionMatrix:
+    """The confusion matrix of :meth:`ScoredFrame.to_dict`'s triples."""
+    cm = ConfusionMatrix()
+    for g, p, n in cells:
+        cm.matrix[g, p] += n
+    return cm
+
+
+def last_part(scored: list[dict[str, Any]], frames: int, share: float = 1 / 3) -> dict[str, Any]:
+    """Live and source mIoU (%) over the scored frames in the last ``share`` of a stream of
+    ``frames`` (records of :meth:`ScoredFrame.to_dict`): where adaptation has had its time."""
+    first = frames - int(frames * share)
+    part = [s for s in scored if s["frame"] >= first]
+    live, source = ConfusionMatrix(), ConfusionMatrix()
+    for s in part:
+        live, source = live + from_cells(s["live"]), source + from_cells(s["source"])
+    if not part:
+        return {"from_frame": first, "scored_frames": 0, "live": None, "source": None, "gain": None}
+    lm, sm = 100 * live.miou, 100 * source.miou
+    return {"from_frame": first, "scored_frames": len(part), "live": lm, "source": sm,
+            "gain": lm - sm}  # fmt: skip
+
+
 class Trainer:
     """Owns the training copy of the network and its optimizer across rounds; each step is
     ``fit``'s (:func:`mapsam.segmentation.train.train_step`). The learning rate stays at
-    ``lr``: a stream has no known length for a schedule to decay over."""
+    ``lr`` (``bn_lr`` / ``head_lr`` for per-domain parameters): a stream has no known length
+    for a schedule to decay over. With ``params`` (the domain's own, see
+    :func:`mapsam.segmentation.bn_domains.train_domain_only`) only those train, batch-norm
+    statistics follow the stream's batches, and a round returns the domain's set
+    (:func:`bn_state`) instead of every weight."""
 
-    def __init__(self, model: nn.Module, cfg: OnlineConfig, device: torch.device) -> None:
+    def __init__(
+        self,
+        model: nn.Module,
+        cfg: OnlineConfig,
+        device: torch.device,
+        start: BNState | None = None,
+    ) -> None:
         self.model = copy.deepcopy(model).to(device)
         self.cfg = cfg
         self.device = device
-        self.optimizer = make_optimizer(self.model, cfg.train)
+        self.params = train_domain_only(self.model, cfg.train_params)
+        if start is not None:  # go on from the domain's set of an earlier run
+            apply_bn_state(self.model, start)
+        rates = domain_rates(self.model, self.params, cfg.bn_lr, cfg.head_lr)
+        self.optimizer = make_optimizer(self.model, cfg.train, rates)
         self.rounds = 0
 
+    def domain_state(self) -> BNState:
+        """The domain's set as the training copy holds it now."""
+        return bn_state(self.model, self.params)
+
     def run_round(self, samples: list[tuple[np.ndarray, np.ndarray]]) -> tuple[dict, float]:
-        """``round_steps`` steps on batches drawn from ``samples``; returns weights and loss."""
+        """``round_steps`` steps on batches drawn from ``samples``; returns what the live model
+        takes (every weight, or the domain's set) and the mean loss."""
         cfg = self.cfg
         rng = np.random.default_rng([cfg.train.seed, self.rounds, 3])
         self.rounds += 1
@@ -106,12 +189,19 @@ class Trainer:
             loss = train_step(forward, self.optimizer, x, y, weights)
             if loss is not None:
                 losses.append(loss)
-        state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        if self.params:
+            state = self.domain_state()
+        else:
+            state = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         return state, float(np.mean(losses)) if losses else float("nan")
 
 
 class OnlineLoop:
-    """Streaming adaptation over frames pushed one at a time (see the module)."""
+    """Streaming adaptation over frames pushed one at a time (see the module).
+
+    ``domain`` names the stream's domain (default ``cfg.domain``); where ``bn_domains`` (a
+    checkpoint's) hold its set, per-domain training goes on from it, and the others are kept
+    as they are (:attr:`bn_domains` is what model.pt stores)."""
 
     def __init__(
         self,
@@ -121,17 +211,34 @@ class OnlineLoop:
         map_cfg: MapConfig | None = None,
         refine_cfg: RefineConfig | None = None,
         device: torch.device | str = "cpu",
+        bn_domains: dict[str, BNState] | None = None,
+        domain: str | None = None,
     ) -> None:
         self.cfg = (cfg or OnlineConfig()).validate()
         self.device = torch.device(device)
-        self.labeler = Labeler(model, self.device, batch_size=1)
+        self.domain = domain or self.cfg.domain
+        domains = dict(bn_domains or {})
+        per_domain = self.cfg.train_params != "all"
+        self.trainer = Trainer(
+            model, self.cfg, self.device, domains.get(self.domain) if per_domain else None
+        )
+        if per_domain:  # one network: the source's tensors, the domain's set applied on top
+            domains[self.domain] = self.trainer.domain_state()
+            self.labeler = Labeler(
+                model, self.device, batch_size=1, bn_domains=domains, domain=self.domain
+            )
+            self.source = Labeler(model, self.device, batch_size=1)
+        else:  # the live model's weights move: the source needs a copy of its own
+            self.labeler = Labeler(model, self.device, batch_size=1)
+            self.source = Labeler(copy.deepcopy(model), self.device, batch_size=1)
         self.sam = sam
         self.refine_cfg = refine_cfg or RefineConfig()
         self.map = SemanticMap(map_cfg, self.device)
         self.buffer: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.cfg.buffer)
-        self.trainer = Trainer(model, self.cfg, self.device)
         self.status = OnlineStatus()
+        self.scored: list[ScoredFrame] = []
         self._confusion = ConfusionMatrix()
+        self._source_confusion = ConfusionMatrix()
         self._thread: threading.Thread | None = None
         self._pending: dict | None = None
         self._lock = threading.Lock()
@@ -142,8 +249,14 @@ class OnlineLoop:
 
     @property
     def model(self) -> nn.Module:
-        """The live model (what labels incoming frames)."""
+        """The live model (what labels incoming frames, with :attr:`bn_domains`' set of
+        :attr:`domain` applied under per-domain training)."""
         return self.labeler.model
+
+    @property
+    def bn_domains(self) -> dict[str, BNState]:
+        """The per-domain sets the live model uses (the stream's domain's: the last round's)."""
+        return self.labeler.bn_domains
 
     @property
     def training(self) -> bool:
@@ -160,9 +273,7 @@ class OnlineLoop:
         pred = self.labeler.predict(frame.rgb)
         labels, confidence = pred.labels[0], pred.confidence[0]
         if frame.has_gt and (st.scored_frames == 0 or n % cfg.eval_every == 0):
-            self._confusion.update(labels, frame.gt)
-            st.scored_frames += 1
-            st.miou = 100 * self._confusion.miou
+            self._score(n, labels, frame)
         if not frame.has_valid_pose:
             st.skipped_pose += 1
         else:
@@ -182,6 +293,19 @@ class OnlineLoop:
         ):
             self._start_round()
         return labels
+
+    def _score(self, n: int, labels: np.ndarray, frame: Frame) -> None:
+        """Score the live labels and the source model's on the same frame."""
+        source = self.source.predict(frame.rgb).labels[0]
+        live_cm = ConfusionMatrix().update(labels, frame.gt)
+        scored = ScoredFrame(n, live_cm, ConfusionMatrix().update(source, frame.gt))
+        self.scored.append(scored)
+        self._confusion += scored.live
+        self._source_confusion += scored.source
+        st = self.status
+        st.scored_frames += 1
+        st.miou = 100 * self._confusion.miou
+        st.source_miou = 100 * self._source_confusion.miou
 
     def _add_keyframe(self, frame: Frame) -> None:
         rendered = self.map.render(frame.K_color, frame.pose, frame.color_size)
@@ -223,8 +347,11 @@ class OnlineLoop:
         with self._lock:
             state, self._pending = self._pending, None
         if state is not None:
-            self.model.load_state_dict(state)
-            self.model.eval()
+            if self.trainer.params:
+                self.bn_domains[self.domain] = state
+            else:
+                self.model.load_state_dict(state)
+                self.model.eval()
             self.status.model_swaps += 1
 
     def close(self) -> OnlineStatus:

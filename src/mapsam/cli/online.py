@@ -1,38 +1,44 @@
 """``mapsam online SOURCE --checkpoint CKPT --out DIR``: the streaming loop over a scene or bag.
 
 Frames are pushed one at a time into :class:`mapsam.adaptation.online.OnlineLoop`; a live status
-line shows frames in, map size, training rounds, the last loss and the live model's mIoU where
-GT exists. DIR receives the adapted model (model.pt), the map (map.npz, mesh.ply) and
-online.json (config, final counters, status after every training round).
+line shows frames in, map size, training rounds, the last loss and the live model's mIoU beside
+the source model's where GT exists. DIR receives the adapted model (model.pt: the source
+weights and the stream's domain's set, as `mapsam adapt` saves it), the map (map.npz, mesh.ply)
+and online.json (config, final counters, status after every training round, both scores of
+every scored frame, and both over the last third of the stream).
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 HELP = "stream a scene folder or ROS bag: segment, map, refine keyframes, train meanwhile"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("online", help=HELP)
+    add_online_arguments(p)
+    p.set_defaults(run=run)
+
+
+def add_online_arguments(p: argparse.ArgumentParser, out_required: bool = True) -> None:
+    """The stream, the checkpoint, the output and every loop setting (also `bench online`)."""
     from mapsam.adaptation.config import OnlineRunConfig
     from mapsam.cli.common import add_scene_arguments
     from mapsam.config import add_arguments
     from mapsam.data.rosbag.options import BagSync, BagTopics
 
-    p = sub.add_parser(
-        "online",
-        help=HELP,
-    )
     p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
     p.add_argument("--checkpoint", required=True, help="the model to start from")
-    p.add_argument("--out", required=True, help="folder for model.pt, map and online.json")
+    p.add_argument("--out", required=out_required, help="folder for model.pt, map and online.json")
     add_scene_arguments(p)
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument(
         "--bn-domain",
         default="auto",
-        help="batch-norm statistics of an adapted checkpoint to start from: auto (the scene's "
+        help="per-domain set of an adapted checkpoint to start from: auto (the stream's "
         "domain when the checkpoint holds it, else the source's), source, or a domain name",
     )
     # a stream has no epochs and no known length for a learning-rate schedule
@@ -40,7 +46,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_arguments(p, OnlineRunConfig, skip=skip)
     add_arguments(p, BagTopics)
     add_arguments(p, BagSync)
-    p.set_defaults(run=run)
 
 
 def open_source(path: str, args: argparse.Namespace):
@@ -55,11 +60,13 @@ def open_source(path: str, args: argparse.Namespace):
     return BagSource(path, from_args(BagTopics, args), args.size, from_args(BagSync, args))
 
 
-def run(args: argparse.Namespace) -> int:
+def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """Stream ``args.source`` once through the loop into ``out``; returns online.json's record."""
     import itertools
 
     from mapsam.adaptation.config import OnlineRunConfig
-    from mapsam.adaptation.online import OnlineLoop
+    from mapsam.adaptation.online import OnlineLoop, last_part
+    from mapsam.adaptation.sequence import save_model
     from mapsam.config import from_args, to_dict
     from mapsam.data.scannet import Scene
     from mapsam.device import pick_device, seed_everything
@@ -67,23 +74,33 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.output_folder import owned_folder
     from mapsam.progress import progress
     from mapsam.refinement.backends import build_segmenter
-    from mapsam.segmentation.bn_domains import apply_bn_state, pick_domain
-    from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
+    from mapsam.segmentation.bn_domains import SOURCE, apply_bn_state, resolve_domain, scene_domain
+    from mapsam.segmentation.checkpoint import load_checkpoint
 
     run_cfg = from_args(OnlineRunConfig, args)
-    cfg = run_cfg.online
+    cfg = run_cfg.online.validate()
     source = open_source(args.source, args)
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(args.checkpoint, device=device)
-    scene = source if isinstance(source, Scene) else None
-    stats = pick_domain(ckpt.bn_domains, args.bn_domain, scene)
-    if stats is not None:  # the live model trains on from this domain's statistics
-        apply_bn_state(ckpt.model, stats)
+    domain = scene_domain(source) if isinstance(source, Scene) else cfg.domain
+    domains = dict(ckpt.bn_domains)
+    wanted = args.bn_domain
+    if wanted == "auto":
+        wanted = domain if domain in domains else SOURCE
+    start = resolve_domain(domains, wanted)  # an unknown name is refused, listing those held
+    if cfg.train_params == "all":  # the live model trains on from the set picked
+        if start != SOURCE:
+            apply_bn_state(ckpt.model, domains[start])
+    elif start == SOURCE:  # the stream's domain starts from the source's own tensors
+        domains.pop(domain, None)
+    else:
+        domains[domain] = domains[start]
     sam = build_segmenter(run_cfg.sam) if cfg.labels == "refined" else None
-    out = Path(args.out)
     with owned_folder(out, "online"):
-        loop = OnlineLoop(ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device)
+        loop = OnlineLoop(
+            ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device, domains, domain
+        )
         rounds: list[dict] = []
         frames = itertools.islice(source, args.max_frames)
         total = min(len(source), args.max_frames or len(source))
@@ -93,23 +110,42 @@ def run(args: argparse.Namespace) -> int:
             if loop.status.rounds_done > done:
                 rounds.append(loop.status.to_dict())
         status = loop.close()
-        save_checkpoint(
-            out / "model.pt", loop.model, ckpt.backbone, to_dict(run_cfg), status.to_dict()
-        )
+        kept = loop.bn_domains if cfg.train_params != "all" else {}
+        save_model(out / "model.pt", loop.model, ckpt.backbone, to_dict(run_cfg), kept,
+                   status.to_dict())  # fmt: skip
         loop.map.save(out / "map.npz")
         loop.map.to_mesh().write_ply(out / "mesh.ply")
+        scored = [s.to_dict() for s in loop.scored]
         record = {
             "source": str(Path(args.source).resolve()),
             "checkpoint": str(Path(args.checkpoint).resolve()),
+            "domain": domain,
+            "started_from": start,
             "config": to_dict(run_cfg),
             "status": status.to_dict(),
+            "last_third": last_part(scored, status.frames_in),
             "rounds": rounds,
+            "scored": scored,
         }
         write_json(out / "online.json", record)
-    print(status.line())
+    return record
+
+
+def run(args: argparse.Namespace) -> int:
+    from mapsam.adaptation.online import OnlineStatus
+
+    out = Path(args.out)
+    record = stream(args, out)
+    status, last = record["status"], record["last_third"]
+    print(OnlineStatus(**status).line())
+    if last["live"] is not None:
+        print(
+            f"last third (frames {last['from_frame']}+, {last['scored_frames']} scored): "
+            f"live {last['live']:.2f} vs source {last['source']:.2f} mIoU ({last['gain']:+.2f})"
+        )
     print(
-        f"{status.frames_while_training} of {status.frames_in} frames came in while a round "
-        f"was training; {status.model_swaps} model swaps"
+        f"{status['frames_while_training']} of {status['frames_in']} frames came in while a "
+        f"round was training; {status['model_swaps']} model swaps"
     )
     print(f"out: {out} (model.pt, map.npz, mesh.ply, online.json)")
     return 0
