@@ -18,6 +18,7 @@ BENCHES: dict[str, str] = {
     "refine-guard": "mapsam.refinement.guard_bench",
     "mapping": "mapsam.mapping.bench",
     "cluster": "mapsam.pipeline.executor_bench",
+    "online": "mapsam.adaptation.online_bench",
 }
 """Stage name -> module holding its benchmark."""
 
