@@ -66,6 +66,11 @@ class OnlineStatus:
     """mIoU (%) of the live model over the GT frames scored so far (every eval_every-th)."""
     source_miou: float | None = None
     """mIoU (%) of the source model (the starting network) over the same frames."""
+    label_miou: float | None = None
+    """mIoU (%) of the training labels of the keyframes that have GT: what the rounds learn."""
+    keyframe_live_miou: float | None = None
+    """mIoU (%) of the live model on those keyframes as they came in: a round can only teach
+    where ``label_miou`` is above it (the teacher's margin)."""
 
     def line(self) -> str:
         parts = [
@@ -239,6 +244,8 @@ class OnlineLoop:
         self.scored: list[ScoredFrame] = []
         self._confusion = ConfusionMatrix()
         self._source_confusion = ConfusionMatrix()
+        self._label_confusion = ConfusionMatrix()
+        self._keyframe_confusion = ConfusionMatrix()
         self._thread: threading.Thread | None = None
         self._pending: dict | None = None
         self._lock = threading.Lock()
@@ -284,7 +291,7 @@ class OnlineLoop:
                     st.integrated += 1
                 st.map_blocks = self.map.grid.count
             if n % cfg.keyframe_every == 0 and st.integrated:
-                self._add_keyframe(frame)
+                self._add_keyframe(frame, labels)
         self._since_round += 1
         if (
             self._since_round >= cfg.train_every
@@ -307,7 +314,7 @@ class OnlineLoop:
         st.miou = 100 * self._confusion.miou
         st.source_miou = 100 * self._source_confusion.miou
 
-    def _add_keyframe(self, frame: Frame) -> None:
+    def _add_keyframe(self, frame: Frame, live: np.ndarray) -> None:
         rendered = self.map.render(frame.K_color, frame.pose, frame.color_size)
         target = rendered.label
         if self.cfg.labels == "refined":
@@ -315,6 +322,11 @@ class OnlineLoop:
         if target.any():
             self.buffer.append((frame.rgb, target))
             self.status.keyframes += 1
+            if frame.has_gt:
+                self._label_confusion.update(target, frame.gt)
+                self._keyframe_confusion.update(live, frame.gt)
+                self.status.label_miou = 100 * self._label_confusion.miou
+                self.status.keyframe_live_miou = 100 * self._keyframe_confusion.miou
 
     def _start_round(self) -> None:
         self._since_round = 0

@@ -45,6 +45,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "last_third_gain": last["gain"],
         "all_scored_source_miou": status["source_miou"],
         "all_scored_live_miou": status["miou"],
+        "keyframe_label_miou": status["label_miou"],
+        "keyframe_live_miou": status["keyframe_live_miou"],
         "rounds": status["rounds_done"],
         "keyframes": status["keyframes"],
         "frames_while_training": status["frames_while_training"],
