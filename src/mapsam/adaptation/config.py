@@ -195,6 +195,7 @@ class AdaptConfig:
             origin = "given" if name in given else f"from --recipe {self.recipe}"
             return f"--{name.replace('_', '-')} {shown} ({origin})"
 
+        replay = dataclasses.replace(self.replay, mix=value["mix"]).validate()
         per_domain = value["train_params"] != "all"
         if per_domain and value["bn"] != "domain":
             raise InputError(
@@ -229,7 +230,7 @@ class AdaptConfig:
             bn=value["bn"],
             train_params=value["train_params"],
             merge=value["merge"],
-            replay=dataclasses.replace(self.replay, mix=value["mix"]).validate(),
+            replay=replay,
             augment=dataclasses.replace(self.augment, crop=value["crop"]),
         )
 

@@ -207,12 +207,14 @@ class StageDir:
 
     def finish(self, summary: dict[str, Any] | None = None) -> dict[str, Any]:
         """Mark complete with ``summary``; removes stale frames' files (see the module) and
-        records the content hash of every file it keeps, so that a later edit is found."""
+        records the content hash of every image it keeps, so that a later edit is found (not of
+        JSON records, which hold timings and so differ from run to run)."""
         if self.frame_files is not None:
             for i in self._written - self._done:
                 for f in self.frame_files(i):
                     f.unlink(missing_ok=True)
-            kept = [f for i in sorted(self._done) for f in self.frame_files(i) if f.exists()]
+            kept = [f for i in sorted(self._done) for f in self.frame_files(i)
+                    if f.suffix != ".json" and f.exists()]  # fmt: skip
             self._state["content"] = {str(f.relative_to(self.path)): file_blake2b(f) for f in kept}
         self._written = set(self._done)
         self._state.update(complete=True, summary=summary or {})
