@@ -133,19 +133,19 @@ def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95) -> 
         tmp.write_bytes(buf.tobytes())
 
 
-PNG_END = b"IEND\xaeB`\x82"
-JPEG_END = b"\xff\xd9"
+PNG_START, PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
 TAIL_BYTES = 64
 """A JPEG's end-of-image marker may be followed by a few bytes of padding."""
 
 
-def check_image_end(path: Path, tail: bytes) -> None:
-    """InputError when an image file ends before its format's end marker (a copy or a download
-    cut short): decoders fill the missing rows with grey and say nothing."""
-    suffix = path.suffix.lower()
-    if suffix in (".jpg", ".jpeg") and JPEG_END not in tail[-TAIL_BYTES:]:
+def check_image_end(path: Path, head: bytes, tail: bytes) -> None:
+    """InputError when a PNG or JPEG file ends before its format's end marker (a copy or a
+    download cut short): decoders fill the missing rows with grey and say nothing. A file that
+    does not start like its format is left to the decoder (not an image at all)."""
+    if head.startswith(JPEG_START) and JPEG_END not in tail[-TAIL_BYTES:]:
         raise InputError(f"{path}: truncated JPEG (no end-of-image marker): the file is cut short")
-    if suffix == ".png" and not tail.endswith(PNG_END):
+    if head.startswith(PNG_START) and not tail.endswith(PNG_END):
         raise InputError(f"{path}: truncated PNG (no IEND chunk): the file is cut short")
 
 
@@ -158,12 +158,13 @@ def image_file_size(path: str | Path) -> tuple[int, int]:
     if not path.is_file():
         raise InputError(f"{path}: file not found")
     with path.open("rb") as f:
+        head = f.read(len(PNG_START))
         end = f.seek(0, os.SEEK_END)
         f.seek(max(0, end - TAIL_BYTES))
         tail = f.read()
     if end == 0:
         raise InputError(f"{path}: not a readable image (empty file)")
-    check_image_end(path, tail)
+    check_image_end(path, head, tail)
     try:
         with Image.open(path) as image:
             return image.size
@@ -176,7 +177,7 @@ def _read(path: Path, flags: int) -> np.ndarray:
         raise InputError(f"{path}: file not found")
     data = np.fromfile(path, dtype=np.uint8)
     if data.size:
-        check_image_end(path, data[-TAIL_BYTES:].tobytes())
+        check_image_end(path, data[: len(PNG_START)].tobytes(), data[-TAIL_BYTES:].tobytes())
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
         raise InputError(f"{path}: not a readable image (empty or corrupt)")
