@@ -85,8 +85,8 @@ RECIPES: dict[str, Recipe] = {
     ),
     "head-domain": Recipe(
         "independent", "domain", "bn-head", 1.0, 0.0, 0.5,
-        "as bn-domain, and the decoder head trained and kept per domain too (more of what the "
-        "labels teach; the source still runs the source network)",
+        "as bn-domain, and the decoder head trained and kept per domain too (takes in more of "
+        "the labels, their mistakes too: measured below bn-domain, +0.5 against +3.2)",
     ),
     "thesis": Recipe(
         "independent", "domain", "all", 0.5, 0.0, 0.5,
