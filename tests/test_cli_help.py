@@ -8,15 +8,19 @@ import sys
 
 import pytest
 
-from mapsam.cli import COMMANDS, build_parser
+from mapsam.cli import COMMANDS, build_parser, main
+from mapsam.cli.bench import BENCHES
 from mapsam.config import _walk
+
+
+def subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(sub.choices)
 
 
 @pytest.fixture(scope="module")
 def commands() -> dict[str, argparse.ArgumentParser]:
-    parser = build_parser("*")
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    return dict(sub.choices)
+    return subcommands(build_parser("*"))
 
 
 def config_classes() -> dict[str, type]:
@@ -54,6 +58,22 @@ OTHER_MEANING = {
 """Hand-written flags that share a config field's name but not its meaning."""
 
 
+def check_config_groups(name: str, parser: argparse.ArgumentParser, classes: dict) -> set[str]:
+    """Assert that every flag mapsam.config.add_arguments made defaults to its field and says
+    so; returns their dests."""
+    in_groups = set()
+    for group in parser._action_groups:
+        cls = classes.get(group.title)
+        if cls is None:
+            continue
+        expected = {f.name: default for f, _, default in _walk(cls())}
+        for action in group._group_actions:
+            in_groups.add(action.dest)
+            assert action.default == expected[action.dest], (name, action.dest)
+            assert "(default: " in action.help, (name, action.dest)
+    return in_groups
+
+
 def test_every_command_shows_the_defaults_of_its_configs(commands):
     assert set(commands) == set(COMMANDS)
     classes = config_classes()
@@ -61,17 +81,8 @@ def test_every_command_shows_the_defaults_of_its_configs(commands):
     checked = 0
     mismatched = []
     for name, parser in commands.items():
-        in_groups = set()
-        for group in parser._action_groups:
-            cls = classes.get(group.title)
-            if cls is None:
-                continue
-            expected = {f.name: default for f, _, default in _walk(cls())}
-            for action in group._group_actions:
-                in_groups.add(action.dest)
-                assert action.default == expected[action.dest], (name, action.dest)
-                assert "(default: " in action.help, (name, action.dest)
-                checked += 1
+        in_groups = check_config_groups(name, parser, classes)
+        checked += len(in_groups)
         for action in parser._actions:
             if action.dest in in_groups or action.dest not in declared or not action.option_strings:
                 continue
@@ -82,6 +93,24 @@ def test_every_command_shows_the_defaults_of_its_configs(commands):
                 mismatched.append((name, action.dest, action.default))
     assert mismatched == [], mismatched
     assert checked > 300
+
+
+def test_every_bench_shows_the_defaults_of_its_configs(commands):
+    # only the config groups: a bench's own flags size its workload (fewer frames, fixed
+    # sizes, the CPU), unlike the stage's settings on purpose
+    benches = subcommands(commands["bench"])
+    assert set(benches) == set(BENCHES)
+    classes = config_classes()
+    checked = sum(len(check_config_groups(name, p, classes)) for name, p in benches.items())
+    assert checked > 50  # bench online takes every online setting
+
+
+@pytest.mark.parametrize("stage", BENCHES)
+def test_every_bench_shows_its_help(stage, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["bench", stage, "--help"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.startswith(f"usage: mapsam bench {stage} ")
 
 
 def test_the_voxel_flag_is_spelled_alike_everywhere(commands):

@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from mapsam import labels as nyu40
+from mapsam.bench.analytic_scene import furnished_room, look_at, orbit_poses, pinhole
+from mapsam.bench.mapping import box_surface_points
 from mapsam.errors import InputError
 from mapsam.mapping import MapConfig, SemanticMap
-from mapsam.mapping.analytic_scene import furnished_room, look_at, orbit_poses, pinhole
-from mapsam.mapping.bench import box_surface_points
 from mapsam.mapping.blocks import BlockGrid, Field
 from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.frame_input import prepare_frame

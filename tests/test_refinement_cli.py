@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.cli import main
 from mapsam.data import Frame, SceneWriter
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_single_channel, write_image
-from mapsam.refinement.shapes import blocky, render_shapes
 
 SIZE = (160, 120)
 
@@ -75,8 +75,8 @@ def test_refine_rejects_bad_pseudo_labels_and_a_missing_model(scene, tmp_path, c
 
 
 def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
+    from mapsam.bench.refine_guard import BACKGROUND, dilate_objects
     from mapsam.data.selection import spread
-    from mapsam.refinement.guard_bench import BACKGROUND, dilate_objects
 
     root, gts = scene
     args = ["bench", "refine-guard", str(root / "scene"), "--frames", "1", "--guard-shares",
@@ -106,7 +106,7 @@ def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
 def test_bench_refine_guard_grows_objects_over_the_scenes_background_and_warns_of_a_no_op(
     tmp_path, capsys
 ):
-    from mapsam.refinement.guard_bench import scene_background
+    from mapsam.bench.refine_guard import scene_background
 
     K = np.array([[60.0, 0, 40], [0, 60.0, 30], [0, 0, 1]])
     rgb, _ = render_shapes((80, 60), seed=1)

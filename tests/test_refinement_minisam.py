@@ -10,11 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
+from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.refinement import RefineConfig, prepare_frame, refine, refine_image
 from mapsam.refinement.minisam import MAX_BATCH, MinisamSegmenter
 from mapsam.refinement.segmenter import Prompt, available_cores
-from mapsam.refinement.shapes import blocky, render_shapes
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.errors import InputError
 from mapsam.refinement import RefineConfig, refine_image
 from mapsam.refinement.backends import SegmenterConfig, build_segmenter
@@ -15,7 +16,6 @@ from mapsam.refinement.minisam import INPUT_SIZE, MinisamSegmenter, preprocess
 from mapsam.refinement.minisam_torch import MinisamTorchSegmenter, check_encoder_size
 from mapsam.refinement.sam_decoder import mask_resize_matrix, resize_matrix
 from mapsam.refinement.segmenter import Prompt
-from mapsam.refinement.shapes import blocky, render_shapes
 
 PROMPTS = [
     Prompt(point=(100.0, 120.0)),
@@ -112,7 +112,7 @@ def test_bad_encoder_sizes_are_refused():
 def test_bench_times_both_encoder_sizes_in_one_run():
     import argparse
 
-    from mapsam.refinement import bench
+    from mapsam.bench import refine as bench
 
     parser = argparse.ArgumentParser()
     bench.add_arguments(parser)

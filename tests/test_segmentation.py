@@ -397,7 +397,7 @@ def test_cli_train_source_then_segment(tmp_path, scene_dir, capsys):
 def test_bench_reports_each_backbone():
     import argparse
 
-    from mapsam.segmentation import bench
+    from mapsam.bench import segment as bench
 
     parser = argparse.ArgumentParser()
     bench.add_arguments(parser)

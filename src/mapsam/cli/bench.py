@@ -1,7 +1,8 @@
 """``mapsam bench STAGE``: speed and memory figures of a stage, printed (``--json``) for notes.
 
-Each stage keeps its benchmark beside its code as a module with ``add_arguments(parser)`` and
-``run(args) -> dict``; this command only dispatches and prints.
+Benchmarks live in :mod:`mapsam.bench`, one module per stage (named as the stage, ``-`` as
+``_``) with ``add_arguments(parser)`` and ``run(args) -> dict``; this command only dispatches and
+prints.
 """
 
 from __future__ import annotations
@@ -12,13 +13,13 @@ import importlib
 from mapsam.cli.common import print_json
 
 BENCHES: dict[str, str] = {
-    "generate": "mapsam.data.synthetic.bench",
-    "segment": "mapsam.segmentation.bench",
-    "refine": "mapsam.refinement.bench",
-    "refine-guard": "mapsam.refinement.guard_bench",
-    "mapping": "mapsam.mapping.bench",
-    "cluster": "mapsam.pipeline.executor_bench",
-    "online": "mapsam.adaptation.online_bench",
+    "generate": "mapsam.bench.generate",
+    "segment": "mapsam.bench.segment",
+    "refine": "mapsam.bench.refine",
+    "refine-guard": "mapsam.bench.refine_guard",
+    "mapping": "mapsam.bench.mapping",
+    "cluster": "mapsam.bench.cluster",
+    "online": "mapsam.bench.online",
 }
 """Stage name -> module holding its benchmark."""
 

@@ -13,19 +13,22 @@ import time
 import torch
 
 from mapsam.camera import format_size, parse_size
+from mapsam.data.scene_config import SceneConfig
 from mapsam.device import pick_device
-from mapsam.segmentation.config import BACKBONES
+from mapsam.segmentation.config import BACKBONES, NetworkConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backbones", nargs="+", default=list(BACKBONES), choices=BACKBONES)
-    parser.add_argument("--size", type=parse_size, default=(320, 240), help="WIDTHxHEIGHT")
+    parser.add_argument("--size", type=parse_size, default=SceneConfig().size, help="WIDTHxHEIGHT")
     parser.add_argument("--batch-size", type=int, default=4, help="frames per forward / step")
     parser.add_argument(
         "--iters", type=int, default=3, help="timed repetitions (after 3 warm-up runs)"
     )
     parser.add_argument("--no-train", action="store_true", help="time inference only")
-    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    parser.add_argument(
+        "--device", default=NetworkConfig().device, help="auto, cpu, cuda or cuda:N"
+    )
 
 
 WARMUP = 3

@@ -16,13 +16,21 @@ import time
 from pathlib import Path
 
 from mapsam.camera import format_size, parse_size
+from mapsam.data.synthetic.settings import GenerateConfig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--domain", default="source", help="domain style (default: source)")
+    defaults = GenerateConfig()  # the scene `mapsam generate` writes, but fewer frames
+    parser.add_argument(
+        "--domain", default=defaults.domain, help="domain style (default: %(default)s)"
+    )
     parser.add_argument("--frames", type=int, default=60, help="frames to render (default: 60)")
-    parser.add_argument("--size", type=parse_size, default=(640, 480), help="colour and depth size")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (default: 0)")
+    parser.add_argument(
+        "--size", type=parse_size, default=defaults.color_size, help="colour and depth size"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=defaults.seed, help="scene seed (default: %(default)s)"
+    )
     parser.add_argument(
         "--workers",
         type=int,

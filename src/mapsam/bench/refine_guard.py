@@ -33,13 +33,13 @@ import numpy as np
 from scipy import ndimage
 
 from mapsam import labels as nyu40
+from mapsam.bench.shapes import blocky
 from mapsam.camera import format_size, parse_size
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames, spread
 from mapsam.evaluation import THESIS_RULE, ConfusionMatrix
 from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
 from mapsam.refinement.refiner import prepare_frame, refine
-from mapsam.refinement.shapes import blocky
 
 BACKGROUND = tuple(nyu40.ID[n] for n in ("wall", "floor", "ceiling"))
 """Classes the grown objects spread over in ``dilate10``, with the scene's most frequent one."""
@@ -95,7 +95,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[0.25, 0.5],
         help="guard_share values compared with the guard off (default: 0.25 0.5)",
     )
-    parser.add_argument("--strategy", default="calc", choices=["calc", "grid"])
+    parser.add_argument("--strategy", default=RefineConfig().strategy, choices=["calc", "grid"])
     parser.add_argument(
         "--preset", default=DEFAULT_PRESET, help="calc preset (default: %(default)s)"
     )

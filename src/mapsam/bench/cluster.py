@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from mapsam.camera import parse_size
-from mapsam.pipeline.config import RunConfig
+from mapsam.pipeline.config import FramesConfig, RunConfig
 from mapsam.pipeline.executor import ExecutorConfig
 from mapsam.pipeline.run import run_pipeline
 
@@ -27,7 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=4, help="synthetic scenes generated")
     parser.add_argument("--frames", type=int, default=30, help="frames per synthetic scene")
     parser.add_argument("--scene-dirs", nargs="*", default=None, help="scenes to run instead")
-    parser.add_argument("--size", type=parse_size, default=(320, 240), help="working size WxH")
+    parser.add_argument(
+        "--size", type=parse_size, default=FramesConfig().size, help="working size WxH"
+    )
     parser.add_argument("--every", type=int, default=2, help="render and refine every k-th frame")
     parser.add_argument("--cpus", type=int, default=2, help="CPUs of the Ray instance")
 

@@ -1,0 +1,1 @@
+"""Benchmarks and their drawn fixtures, kept apart so that no product stage imports them."""
