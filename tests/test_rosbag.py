@@ -13,11 +13,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from bag_builder import T0, BagBuilder
-from mapsam.camera import scale_intrinsics
+from mapsam.camera import parse_extrinsic, pose_matrices, scale_intrinsics
 from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.rosbag import BagTopics, read_bag
-from mapsam.data.rosbag.poses import TransformTree, parse_extrinsic, pose_matrices
+from mapsam.data.rosbag.poses import TransformTree
 from mapsam.data.rosbag.sync import nearest
 from mapsam.errors import InputError
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import cv2
@@ -85,6 +86,54 @@ def check_pose(pose: np.ndarray, what: str = "pose") -> np.ndarray:
     if np.abs(pose[3] - (0, 0, 0, 1)).max() > RIGID_TOLERANCE:
         raise InputError(f"{what}: last row must be 0 0 0 1, got {pose[3].tolist()}")
     return pose
+
+
+def pose_matrices(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
+    """(N, 3) translations and (N, 4) quaternions (x, y, z, w, as ROS and TUM order them) ->
+    (N, 4, 4).
+
+    Quaternions are normalised; a zero or non-finite one gives a NaN pose, so that the frame is
+    skipped as untracked instead of failing the whole recording.
+    """
+    from scipy.spatial.transform import Rotation  # 0.2 s: only for callers that read quaternions
+
+    translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
+    quaternion = np.asarray(quaternion, dtype=np.float64).reshape(-1, 4)
+    poses = np.full((len(translation), 4, 4), np.nan)
+    poses[:, 3] = (0, 0, 0, 1)
+    norm = np.linalg.norm(quaternion, axis=1)
+    ok = np.isfinite(norm) & (norm > 1e-9)
+    if ok.any():
+        poses[ok, :3, :3] = Rotation.from_quat(quaternion[ok]).as_matrix()
+    poses[:, :3, 3] = np.where(ok[:, None], translation, np.nan)
+    return poses
+
+
+def parse_extrinsic(text: str, what: str = "camera extrinsic") -> np.ndarray | None:
+    """A fixed transform as a user writes it (a rig's depth-to-colour, a body-to-optical
+    frame): ``x y z qx qy qz qw``, 16 numbers (a row-major 4x4) or a file of 4x4 numbers ->
+    checked 4x4; empty -> None. ``what`` names the option in a file's errors."""
+    if not text.strip():
+        return None
+    if Path(text).is_file():
+        values = np.array(Path(text).read_text().split(), dtype=np.float64)
+        if values.size != 16:
+            raise InputError(f"{text}: {what} must hold 4x4 numbers, found {values.size}")
+        return check_pose(values.reshape(4, 4), f"{text}: {what}")
+    try:
+        values = np.array(text.replace(",", " ").split(), dtype=np.float64)
+    except ValueError:
+        raise InputError(f"camera extrinsic {text!r}: not a list of numbers") from None
+    if values.size == 7:
+        pose = pose_matrices(values[:3], values[3:])[0]
+    elif values.size == 16:
+        pose = values.reshape(4, 4)
+    else:
+        raise InputError(
+            f"camera extrinsic {text!r}: expected 7 numbers (x y z qx qy qz qw) or 16 (a 4x4), "
+            f"got {values.size}"
+        )
+    return check_pose(pose, f"camera extrinsic {text!r}")
 
 
 def check_intrinsics(K: np.ndarray, what: str = "intrinsics") -> np.ndarray:

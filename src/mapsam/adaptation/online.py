@@ -32,7 +32,7 @@ from mapsam import labels as nyu40
 from mapsam.adaptation.config import OnlineConfig
 from mapsam.data.frame import Frame
 from mapsam.evaluation import ConfusionMatrix
-from mapsam.mapping import MapConfig, SemanticMap
+from mapsam.mapping import MapConfig, RenderConfig, SemanticMap
 from mapsam.refinement import RefineConfig, refine_image
 from mapsam.segmentation.bn_domains import (
     BNState,
@@ -315,7 +315,9 @@ class OnlineLoop:
         st.source_miou = 100 * self._source_confusion.miou
 
     def _add_keyframe(self, frame: Frame, live: np.ndarray) -> None:
-        rendered = self.map.render(frame.K_color, frame.pose, frame.color_size)
+        rendered = self.map.render_pseudo_labels(
+            frame.K_color, frame.pose, frame.color_size, RenderConfig()
+        )
         target = rendered.label
         if self.cfg.labels == "refined":
             target = refine_image(self.sam, frame.rgb, target, self.refine_cfg).labels

@@ -8,18 +8,17 @@ are merged. Each vertex takes the fused label of the voxel holding it and its NY
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from mapsam import labels as nyu40
 from mapsam.io import atomic_path
-
-if TYPE_CHECKING:
-    from mapsam.mapping.semantic_map import SemanticMap
+from mapsam.mapping.blocks import BlockGrid
+from mapsam.mapping.semantics import MeasurementModel
 
 CHUNK_BLOCKS = 8
 """Blocks per chunk edge: 8 blocks of 8 voxels make a 65^3 sample grid (1 MiB of float32)."""
@@ -74,13 +73,13 @@ class Mesh:
             f.write(face.tobytes())
 
 
-def extract_mesh(smap: SemanticMap) -> Mesh:
-    """Marching cubes over every chunk of allocated blocks."""
+def extract_mesh(grid: BlockGrid, voxel_size: float, model: MeasurementModel | None) -> Mesh:
+    """Marching cubes over every chunk of allocated blocks of ``grid``; vertex labels from
+    ``model``'s fused scores (0 everywhere without one)."""
     from skimage.measure import marching_cubes
 
-    cfg = smap.config
     vertices, faces, count = [], [], 0
-    for start, volume, seen in _chunk_volumes(smap):
+    for start, volume, seen in _chunk_volumes(grid):
         if not (volume.min() < 0 < volume.max()):
             continue
         verts, tris, _, _ = marching_cubes(volume, 0.0)
@@ -93,19 +92,19 @@ def extract_mesh(smap: SemanticMap) -> Mesh:
         cube = np.floor(verts[tris].mean(1)).astype(np.int64).clip(0, side - 2)
         tris = tris[cubes[cube[:, 0], cube[:, 1], cube[:, 2]]]
         if len(tris):
-            vertices.append((verts + 0.5 + start) * cfg.voxel_size)
+            vertices.append((verts + 0.5 + start) * voxel_size)
             faces.append(tris + count)
             count += len(verts)
     if not faces:
         return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
-    verts, tris = _merge(np.concatenate(vertices), np.concatenate(faces), cfg.voxel_size)
-    return Mesh(verts.astype(np.float32), tris.astype(np.int32), _vertex_labels(smap, verts))
+    verts, tris = _merge(np.concatenate(vertices), np.concatenate(faces), voxel_size)
+    labels = _vertex_labels(grid, voxel_size, model, verts)
+    return Mesh(verts.astype(np.float32), tris.astype(np.int32), labels)
 
 
-def _chunk_volumes(smap: SemanticMap):
+def _chunk_volumes(grid: BlockGrid) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per chunk: its corner voxel (3,) and its dense TSDF (+1 where unobserved) and
     observed mask, both (CHUNK_BLOCKS * R + 1)^3, copied block by block."""
-    grid = smap.grid
     if grid.count == 0:
         return
     res, c = grid.resolution, CHUNK_BLOCKS
@@ -145,16 +144,17 @@ def _merge(verts: np.ndarray, tris: np.ndarray, voxel: float) -> tuple[np.ndarra
     return verts[first[used]], remap[tris]
 
 
-def _vertex_labels(smap: SemanticMap, verts: np.ndarray) -> np.ndarray:
-    if smap.model is None or len(verts) == 0:
+def _vertex_labels(
+    grid: BlockGrid, voxel_size: float, model: MeasurementModel | None, verts: np.ndarray
+) -> np.ndarray:
+    if model is None or len(verts) == 0:
         return np.zeros(len(verts), np.uint8)
-    grid = smap.grid
     out = np.zeros(len(verts), np.uint8)
     step = 1 << 16
     for i in range(0, len(verts), step):
         pts = torch.from_numpy(verts[i : i + step]).to(grid.device)
-        pos = grid.lookup_voxels(torch.floor(pts / smap.config.voxel_size).long())
+        pos = grid.lookup_voxels(torch.floor(pts / voxel_size).long())
         scores = grid.flat("scores")[pos.clamp(min=0)]
-        label, _ = smap.model.label_and_confidence(scores)
+        label, _ = model.label_and_confidence(scores)
         out[i : i + step] = torch.where(pos >= 0, label, 0).cpu().numpy().astype(np.uint8)
     return out

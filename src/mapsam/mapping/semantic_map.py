@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -15,15 +15,14 @@ from mapsam.device import one_thread
 from mapsam.errors import InputError
 from mapsam.mapping.blocks import INITIAL_BLOCKS, BlockGrid, Field
 from mapsam.mapping.compiled import check_threads, compiled_threads, use_compiled
-from mapsam.mapping.config import MapConfig, check_sigma
+from mapsam.mapping.config import MapConfig, RenderConfig, check_sigma
 from mapsam.mapping.frame_input import TOUCH_ROWS, ArrayLike, prepare_frame
 from mapsam.mapping.integrate import integrate_frame, touched_slots
+from mapsam.mapping.mesh import Mesh, extract_mesh
 from mapsam.mapping.raycast import RenderCache, RenderResult, camera_rays, raycast
 from mapsam.mapping.semantics import MeasurementModel
 from mapsam.mapping.smoothing import smooth_render
-
-if TYPE_CHECKING:
-    from mapsam.mapping.mesh import Mesh
+from mapsam.mapping.storage import StoredMap, load_map, save_map
 
 MAX_CACHED_RAYS = 16
 _RAYS: dict[tuple, torch.Tensor] = {}
@@ -194,6 +193,14 @@ class SemanticMap:
             result = smooth_render(result, smoothing_sigma)
         return result if with_probs else replace(result, probs=None)
 
+    def render_pseudo_labels(
+        self, K: np.ndarray, pose: np.ndarray, size: Size, cfg: RenderConfig
+    ) -> RenderResult:
+        """A camera's pseudo-labels (with their depth and confidence) as ``cfg`` makes them:
+        the one way the render stage and the online loop's keyframes label a frame, so that a
+        render setting reaches both."""
+        return self.render(K, pose, size, smoothing_sigma=cfg.smoothing_sigma)
+
     # -- inspection ---------------------------------------------------------------------
     def voxel_log_probs(self, points: ArrayLike) -> torch.Tensor:
         """Kimera's log-probabilities (N, 40) of the voxels holding world points (N, 3);
@@ -221,20 +228,42 @@ class SemanticMap:
 
     # -- persistence and export ---------------------------------------------------------
     def save(self, path: str | Path) -> None:
-        from mapsam.mapping.storage import save_map
-
-        save_map(self, path)
+        n = self.grid.count
+        fields = {name: tensor[:n].cpu().numpy() for name, tensor in self.grid.data.items()}
+        stored = StoredMap(
+            self.config,
+            dict(self.counters),
+            self.scene_id,
+            self.grid.box,
+            self.grid.coords[:n].cpu().numpy(),
+            fields,
+        )
+        save_map(stored, path)
 
     @classmethod
     def load(
         cls, path: str | Path, device: str | torch.device = "cpu", threads: int = 1
     ) -> SemanticMap:
-        from mapsam.mapping.storage import load_map
-
-        return load_map(path, device, threads)
+        """The map ``save`` wrote; InputError when a field does not fit the saved config."""
+        stored = load_map(path)
+        smap = cls(stored.config, device, threads=threads)
+        grid = smap.grid
+        coords = torch.from_numpy(stored.coords).to(device)
+        data = {}
+        for name, field in grid.fields.items():
+            expected = (coords.shape[0], grid.voxels_per_block, *field.shape)
+            array = stored.fields.get(name)
+            if array is None or array.shape != expected:
+                got = None if array is None else array.shape
+                raise InputError(
+                    f"{Path(path)}: field {name!r} has shape {got}, expected {expected}"
+                )
+            data[name] = torch.from_numpy(array).to(device=device, dtype=field.dtype)
+        grid.restore(coords, data, stored.box)
+        smap.counters.update(stored.counters)
+        smap.scene_id = stored.scene_id
+        return smap
 
     def to_mesh(self) -> Mesh:
         """The labelled zero surface (marching cubes), NYU40 vertex colours."""
-        from mapsam.mapping.mesh import extract_mesh
-
-        return extract_mesh(self)
+        return extract_mesh(self.grid, self.config.voxel_size, self.model)

@@ -1,27 +1,28 @@
 """Saving and loading a map exactly: one .npz (written atomically) holding the config, the
 block coordinates in slot order and every per-voxel field, so a loaded map renders bit for bit
-like the saved one."""
+like the saved one.
+
+This module knows the file, not the map: it reads and writes a :class:`StoredMap`, and
+:class:`~mapsam.mapping.semantic_map.SemanticMap` turns its voxels into one and back."""
 
 from __future__ import annotations
 
 import json
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from mapsam.config import from_args, to_dict
 from mapsam.errors import InputError
 from mapsam.io import atomic_path
 from mapsam.mapping.config import MapConfig
 
-if TYPE_CHECKING:
-    from mapsam.mapping.semantic_map import SemanticMap
-
 FORMAT = "mapsam-semantic-map/1"
 SUFFIX = ".npz"
+FIELD_PREFIX = "field_"
+"""Before each per-voxel field's name among the file's arrays (beside ``meta`` and ``coords``)."""
 
 
 RECORD_KIND = "mapsam map record"
@@ -95,16 +96,29 @@ def check_map_target(path: Path, mesh: bool = True) -> Path:
     return path
 
 
-def save_map(smap: SemanticMap, path: str | Path) -> None:
-    grid = smap.grid
-    n = grid.count
-    arrays = {name: tensor[:n].cpu().numpy() for name, tensor in grid.data.items()}
-    origin, dims = grid.box
+@dataclass
+class StoredMap:
+    """What a map file holds, as numpy arrays on the CPU."""
+
+    config: MapConfig
+    counters: dict[str, int]
+    scene_id: str | None
+    box: tuple[list[int], list[int]]
+    """The block index's (origin, dims): ray casting works relative to it."""
+    coords: np.ndarray
+    """(N, 3) int64 block coordinates in slot order."""
+    fields: dict[str, np.ndarray]
+    """Each per-voxel field, (N, R^3, ...); the map checks them against its own fields."""
+
+
+def save_map(stored: StoredMap, path: str | Path) -> None:
+    """Write ``stored`` atomically: a save cut short leaves the old map in place."""
+    origin, dims = stored.box
     meta = {
         "format": FORMAT,
-        "config": to_dict(smap.config),
-        "counters": dict(smap.counters),
-        "scene_id": smap.scene_id,
+        "config": to_dict(stored.config),
+        "counters": stored.counters,
+        "scene_id": stored.scene_id,
         "index_origin": origin,
         "index_dims": dims,
     }
@@ -112,8 +126,8 @@ def save_map(smap: SemanticMap, path: str | Path) -> None:
         np.savez(
             f,
             meta=np.array(json.dumps(meta)),
-            coords=grid.coords[:n].cpu().numpy(),
-            **{f"field_{name}": a for name, a in arrays.items()},
+            coords=stored.coords,
+            **{FIELD_PREFIX + name: a for name, a in stored.fields.items()},
         )
 
 
@@ -146,27 +160,21 @@ def load_meta(path: str | Path) -> dict:
     return _meta(path, _read_npz(path, ("meta",)))
 
 
-def load_map(path: str | Path, device: str | torch.device = "cpu", threads: int = 1) -> SemanticMap:
-    from mapsam.mapping.semantic_map import SemanticMap
-
+def load_map(path: str | Path) -> StoredMap:
+    """The arrays of a map file, checked as far as the file alone allows (format, config); the
+    map built from them checks the fields against that config."""
     path = Path(path)
     files = _read_npz(path)
     if "meta" not in files or "coords" not in files:
         raise InputError(f"{path}: not a mapsam map (missing meta / coords)")
     meta = _meta(path, files)
-    smap = SemanticMap(from_args(MapConfig, meta["config"]), device, threads=threads)
-    grid = smap.grid
-    coords = torch.from_numpy(files["coords"]).to(device)
-    data = {}
-    for name, field in grid.fields.items():
-        key = f"field_{name}"
-        expected = (coords.shape[0], grid.voxels_per_block, *field.shape)
-        if key not in files or files[key].shape != expected:
-            got = files[key].shape if key in files else None
-            raise InputError(f"{path}: field {name!r} has shape {got}, expected {expected}")
-        data[name] = torch.from_numpy(files[key]).to(device=device, dtype=field.dtype)
-    box = (meta.get("index_origin", [0, 0, 0]), meta.get("index_dims", [0, 0, 0]))
-    grid.restore(coords, data, box)
-    smap.counters.update(meta.get("counters", {}))
-    smap.scene_id = meta.get("scene_id")
-    return smap
+    return StoredMap(
+        config=from_args(MapConfig, meta["config"]),
+        counters=meta.get("counters", {}),
+        scene_id=meta.get("scene_id"),
+        box=(meta.get("index_origin", [0, 0, 0]), meta.get("index_dims", [0, 0, 0])),
+        coords=files["coords"],
+        fields={
+            k.removeprefix(FIELD_PREFIX): a for k, a in files.items() if k.startswith(FIELD_PREFIX)
+        },
+    )

@@ -124,11 +124,8 @@ def render(
     the rendered depth. ``smap`` may be None when ``ids`` is empty."""
     for i in progress(ids, f"{scene.name}: render"):
         start = time.perf_counter()
-        result = smap.render(
-            scene.K_color,
-            scene.read_pose(i),
-            scene.working_size,
-            smoothing_sigma=cfg.smoothing_sigma,
+        result = smap.render_pseudo_labels(
+            scene.K_color, scene.read_pose(i), scene.working_size, cfg
         )
         if depth:
             write_depth(out, i, result.depth)

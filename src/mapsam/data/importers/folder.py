@@ -21,12 +21,7 @@ from mapsam.camera import check_pose, invert_pose, is_finite_pose
 from mapsam.config import option
 from mapsam.data.frame import Frame
 from mapsam.data.importers.depth import read_raw_depth
-from mapsam.data.importers.source import (
-    ImportOptions,
-    ImportSource,
-    parse_extrinsic,
-    parse_intrinsics,
-)
+from mapsam.data.importers.source import ImportOptions, ImportSource, rig_cameras
 from mapsam.errors import InputError
 from mapsam.io import read_matrix, read_rgb, read_single_channel
 
@@ -93,11 +88,9 @@ def open_source(src: Path, opts: FolderOptions, common: ImportOptions) -> Import
         for pattern in (opts.depth, opts.pose):
             if not file(pattern, i).is_file():
                 raise InputError(f"{file(pattern, i)}: file not found (frame {i})")
-    K_color = parse_intrinsics(opts.intrinsics, "--intrinsics")
-    K_depth = K_color
-    if opts.depth_intrinsics:
-        K_depth = parse_intrinsics(opts.depth_intrinsics, "--depth-intrinsics")
-    offset = parse_extrinsic(opts.depth_to_color, "--depth-to-color")
+    K_color, K_depth, offset = rig_cameras(
+        opts.intrinsics, opts.depth_intrinsics, opts.depth_to_color
+    )
     to_color = invert_pose(offset) if offset is not None else None
     scale, invalid = common.scale(1000.0), common.invalid()
     table = nyu40.load_scannet_mapping(opts.label_map) if opts.label_map else None

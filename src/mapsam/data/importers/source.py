@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mapsam.camera import check_intrinsics, check_pose
+from mapsam.camera import check_intrinsics, parse_extrinsic
 from mapsam.config import option
 from mapsam.data.depth_check import common_scale, measurement_record
 from mapsam.data.depth_scale import DepthView, choose_pairs, measure_depth_factor
@@ -121,18 +121,17 @@ def parse_intrinsics(text: str, what: str) -> np.ndarray:
     raise InputError(f"{what} {text!r}: expected fx fy cx cy, 9 numbers (3x3) or a file")
 
 
-def parse_extrinsic(text: str, what: str) -> np.ndarray | None:
-    """Empty -> None; ``x y z qx qy qz qw``, 16 numbers or a 4x4 text file -> checked 4x4."""
-    if not text.strip():
-        return None
-    if Path(text).is_file():
-        values = np.array(Path(text).read_text().split(), dtype=np.float64)
-        if values.size != 16:
-            raise InputError(f"{text}: {what} must hold 4x4 numbers, found {values.size}")
-        return check_pose(values.reshape(4, 4), f"{text}: {what}")
-    from mapsam.data.rosbag.poses import parse_extrinsic as parse_numbers
-
-    return parse_numbers(text)
+def rig_cameras(
+    intrinsics: str, depth_intrinsics: str, depth_to_color: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``--intrinsics``, ``--depth-intrinsics`` and ``--depth-to-color`` of the formats whose
+    files carry no calibration -> K_color, K_depth (empty: the colour camera's) and the
+    depth-to-colour transform (None: the cameras share a centre)."""
+    K_color = parse_intrinsics(intrinsics, "--intrinsics")
+    K_depth = K_color
+    if depth_intrinsics:
+        K_depth = parse_intrinsics(depth_intrinsics, "--depth-intrinsics")
+    return K_color, K_depth, parse_extrinsic(depth_to_color, "--depth-to-color")
 
 
 def measure_source_scale(source: ImportSource, ids: list[int]) -> dict[str, Any]:

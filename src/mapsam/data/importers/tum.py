@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mapsam.camera import check_pose, is_finite_pose
+from mapsam.camera import check_pose, is_finite_pose, pose_matrices
 from mapsam.config import option
 from mapsam.data.frame import Frame
 from mapsam.data.importers.depth import read_raw_depth
 from mapsam.data.importers.source import ImportOptions, ImportSource, parse_intrinsics
-from mapsam.data.rosbag.poses import pose_matrices
 from mapsam.data.rosbag.sync import NS, nearest
 from mapsam.errors import InputError
 from mapsam.io import read_rgb

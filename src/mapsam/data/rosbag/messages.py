@@ -11,8 +11,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from mapsam.camera import Size, check_intrinsics
-from mapsam.data.rosbag.poses import pose_matrices
+from mapsam.camera import Size, check_intrinsics, pose_matrices
 from mapsam.data.scannet import DEPTH_SHIFT
 from mapsam.errors import InputError
 

@@ -1,4 +1,4 @@
-"""Camera poses: ROS translations and quaternions as 4x4 matrices, and poses over time.
+"""Camera poses over time (ROS quaternions become matrices in :func:`mapsam.camera.pose_matrices`).
 
 A pose stream is one stamped topic (:class:`StampedPoses`) or a TF chain of static and moving
 transforms (:class:`TransformChain`); both answer one question, ``at``: the pose nearest each
@@ -12,49 +12,10 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from mapsam.camera import check_pose, invert_pose
+from mapsam.camera import invert_pose
 from mapsam.data.rosbag.sync import nearest
 from mapsam.errors import InputError
-
-
-def pose_matrices(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(N, 3) translations and (N, 4) quaternions (x, y, z, w, as ROS orders them) -> (N, 4, 4).
-
-    Quaternions are normalised; a zero or non-finite one gives a NaN pose, so that the frame is
-    skipped as untracked instead of failing the whole bag.
-    """
-    translation = np.asarray(translation, dtype=np.float64).reshape(-1, 3)
-    quaternion = np.asarray(quaternion, dtype=np.float64).reshape(-1, 4)
-    poses = np.full((len(translation), 4, 4), np.nan)
-    poses[:, 3] = (0, 0, 0, 1)
-    norm = np.linalg.norm(quaternion, axis=1)
-    ok = np.isfinite(norm) & (norm > 1e-9)
-    if ok.any():
-        poses[ok, :3, :3] = Rotation.from_quat(quaternion[ok]).as_matrix()
-    poses[:, :3, 3] = np.where(ok[:, None], translation, np.nan)
-    return poses
-
-
-def parse_extrinsic(text: str) -> np.ndarray:
-    """``camera_extrinsic`` -> 4x4 (identity when empty)."""
-    if not text.strip():
-        return np.eye(4)
-    try:
-        values = np.array(text.replace(",", " ").split(), dtype=np.float64)
-    except ValueError:
-        raise InputError(f"camera extrinsic {text!r}: not a list of numbers") from None
-    if values.size == 7:
-        pose = pose_matrices(values[:3], values[3:])[0]
-    elif values.size == 16:
-        pose = values.reshape(4, 4)
-    else:
-        raise InputError(
-            f"camera extrinsic {text!r}: expected 7 numbers (x y z qx qy qz qw) or 16 (a 4x4), "
-            f"got {values.size}"
-        )
-    return check_pose(pose, f"camera extrinsic {text!r}")
 
 
 @dataclass

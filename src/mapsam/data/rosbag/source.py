@@ -23,12 +23,19 @@ from rosbags.rosbag1 import ReaderError as Rosbag1Error
 from rosbags.rosbag2 import ReaderError as Rosbag2Error
 from rosbags.typesys import Stores, get_typestore
 
-from mapsam.camera import Size, check_pose, format_size, scale_intrinsics, warp_to_intrinsics
+from mapsam.camera import (
+    Size,
+    check_pose,
+    format_size,
+    parse_extrinsic,
+    scale_intrinsics,
+    warp_to_intrinsics,
+)
 from mapsam.config import to_dict
 from mapsam.data.frame import Frame
 from mapsam.data.rosbag import messages as m
 from mapsam.data.rosbag.options import BagSync, BagTopics
-from mapsam.data.rosbag.poses import StampedPoses, TransformTree, parse_extrinsic
+from mapsam.data.rosbag.poses import StampedPoses, TransformTree
 from mapsam.data.rosbag.sync import nearest
 from mapsam.data.scannet import DEFAULT_SIZE
 from mapsam.errors import InputError
@@ -132,7 +139,8 @@ class BagSource:
         self.topics = topics or BagTopics()
         self.sync = sync or BagSync()
         self.size = size
-        self.extrinsic = parse_extrinsic(self.topics.camera_extrinsic)
+        extrinsic = parse_extrinsic(self.topics.camera_extrinsic)
+        self.extrinsic = np.eye(4) if extrinsic is None else extrinsic
         self.counts = BagCounts()
         self.warnings: list[str] = []
         self._plan = self._index()

@@ -1,0 +1,99 @@
+"""mapsam's layers, read from the source: the stages' libraries (segmentation, mapping,
+refinement, data) never import what is built on them (pipeline, adaptation, report, cli), the
+product never imports the benches, and no module imports itself round a circle.
+
+Every ``import`` counts, in a function or under TYPE_CHECKING too: a lazy import hides a
+dependency from the import system, not from the design."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import mapsam
+
+ROOT = Path(mapsam.__file__).parent
+LOWER = ("segmentation", "mapping", "refinement", "data")
+UPPER = ("pipeline", "adaptation", "report", "cli")
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path) -> list[tuple[str, int]]:
+    """The mapsam modules (or packages) ``path`` imports, with the line of each import."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(alias.name, node.lineno) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            assert not node.level, f"{path}:{node.lineno}: mapsam imports by absolute names"
+            # ``from pkg import name`` imports the module pkg.name when there is one
+            found += [(f"{node.module}.{alias.name}", node.lineno) for alias in node.names]
+            found.append((node.module, node.lineno))
+    return [(name, line) for name, line in found if name.split(".")[0] == "mapsam"]
+
+
+def _graph() -> dict[str, list[tuple[str, int]]]:
+    """Module -> the mapsam modules and packages it imports (names that are neither, such as
+    the class in ``from mapsam.mapping import SemanticMap``, are dropped)."""
+    files = {_module_name(p): p for p in sorted(ROOT.rglob("*.py"))}
+    return {
+        module: [(name, line) for name, line in _imports(path) if name in files]
+        for module, path in files.items()
+    }
+
+
+def _layer(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def test_lower_layers_import_nothing_above_them():
+    arrows = [
+        f"{module}:{line} -> {target}"
+        for module, targets in _graph().items()
+        if _layer(module) in LOWER
+        for target, line in targets
+        if _layer(target) in UPPER
+    ]
+    assert not arrows, "lower layers import upper ones:\n" + "\n".join(arrows)
+
+
+def test_only_the_cli_imports_the_benches():
+    arrows = [
+        f"{module}:{line} -> {target}"
+        for module, targets in _graph().items()
+        if _layer(module) not in ("bench", "cli")
+        for target, line in targets
+        if _layer(target) == "bench"
+    ]
+    assert not arrows, "product modules import mapsam.bench:\n" + "\n".join(arrows)
+
+
+def test_no_import_cycles():
+    """A package's ``__init__`` re-exporting its modules is not a cycle: its own imports are
+    left out, the imports of it stay."""
+    edges = {
+        module: {target for target, _ in targets if target != module}
+        for module, targets in _graph().items()
+        if not (ROOT.parent / module.replace(".", "/") / "__init__.py").is_file()
+    }
+    done: set[str] = set()
+
+    def cycle_from(module: str, path: list[str]) -> list[str] | None:
+        if module in path:
+            return [*path[path.index(module) :], module]
+        if module in done:
+            return None
+        for target in sorted(edges.get(module, ())):
+            if found := cycle_from(target, [*path, module]):
+                return found
+        done.add(module)
+        return None
+
+    for module in sorted(edges):
+        cycle = cycle_from(module, [])
+        assert cycle is None, "import cycle: " + " -> ".join(cycle)
