@@ -123,7 +123,7 @@ class KilledOnce(RunJob):
     marker: Path = Path()
 
     def run(self, scene_dir, models):
-        import mapsam.refinement.overlap as refinement
+        import mapsam.refinement.encoder_pipeline as refinement
         from mapsam.mapping import SemanticMap
         from mapsam.segmentation.inference import Labeler
 

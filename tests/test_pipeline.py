@@ -90,7 +90,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, clean_run, monkeypa
     monkeypatch.setattr("mapsam.segmentation.inference.Labeler.predict", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.integrate", fail)
     monkeypatch.setattr("mapsam.mapping.SemanticMap.render", fail)
-    monkeypatch.setattr("mapsam.refinement.overlap.refine_frames", fail)
+    monkeypatch.setattr("mapsam.refinement.encoder_pipeline.refine_frames", fail)
     again = run_pipeline([scene], run, config(ckpt))
     assert again["scenes"][scene.name]["evaluation"] == m["evaluation"]
 
@@ -107,7 +107,7 @@ def test_runs_every_stage_then_reuses_the_cache(tiny_inputs, clean_run, monkeypa
 def test_interrupted_run_resumes_to_the_same_metrics(tiny_inputs, clean_run, tmp_path, monkeypatch):
     scene, ckpt = tiny_inputs
     _, clean = clean_run
-    import mapsam.refinement.overlap as refinement
+    import mapsam.refinement.encoder_pipeline as refinement
 
     real, calls = refinement.refine, []
 
@@ -228,7 +228,7 @@ def test_a_rerun_with_new_settings_never_leaves_old_metrics(tiny_inputs, clean_r
             run_pipeline([scene], run, config(ckpt))
     finally:
         lock.release()
-    import mapsam.refinement.overlap as refinement
+    import mapsam.refinement.encoder_pipeline as refinement
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt

@@ -23,12 +23,12 @@ from mapsam.config import option
 from mapsam.data.scannet import DEFAULT_SIZE
 from mapsam.errors import InputError
 from mapsam.mapping.config import MapConfig
-from mapsam.refinement.backends import SegmenterConfig
-from mapsam.refinement.config import RefineConfig
+from mapsam.refinement.config import RefineConfig, SamConfig
 from mapsam.segmentation.bn_domains import SOURCE
 from mapsam.segmentation.config import AugmentConfig, TrainConfig
 
-LabelSource = Literal["refined", "pseudo"]
+TrainingLabels = Literal["refined", "pseudo"]
+"""Which of the pipeline's label folders a network adapts on."""
 
 
 AdaptMode = Literal["sequential", "independent"]
@@ -156,7 +156,7 @@ class AdaptConfig:
         "with the adapted network and the scene adapts again from its start on the new labels "
         "(needs labelling here: no --labels-from beyond the first round's)",
     )
-    labels: LabelSource = option("refined", "train on the pipeline's refined or pseudo labels")
+    labels: TrainingLabels = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
         None,
         "a finished `mapsam run` folder whose label folders are used (default: label each "
@@ -245,7 +245,7 @@ class OnlineConfig:
     round_steps: int = option(10, "optimizer steps per training round")
     min_keyframes: int = option(4, "keyframes needed before the first round")
     buffer: int = option(200, "keyframes kept for training (oldest dropped first)")
-    labels: LabelSource = option("refined", "train on refined (SAM) or pseudo (map) labels")
+    labels: TrainingLabels = option("refined", "train on refined (SAM) or pseudo (map) labels")
     background: bool = option(
         True, "train in a background thread (off: interleaved, each round runs inside push)"
     )
@@ -299,4 +299,4 @@ class OnlineRunConfig:
     online: OnlineConfig = field(default_factory=OnlineConfig)
     map: MapConfig = field(default_factory=MapConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
-    sam: SegmenterConfig = field(default_factory=SegmenterConfig)
+    sam: SamConfig = field(default_factory=SamConfig)

@@ -45,10 +45,10 @@ class SceneLabeller:
         self._sam = None
 
     def __call__(self, scene_dir: Path, model: nn.Module, weights: Path, round_: int = 0) -> Path:
-        from mapsam.refinement.backends import build_segmenter
+        from mapsam.refinement.backends import build_sam
 
         if self._sam is None:
-            self._sam = build_segmenter(self.job.cfg.sam)
+            self._sam = build_sam(self.job.cfg.sam)
         job = dataclasses.replace(self.job, root=labels_root(self.root, round_))
         return job.run(scene_dir, job.models(model, weights, self._sam, self.device))
 
@@ -96,11 +96,11 @@ class LabelJob:
         return params_key({"checkpoint": str(self.checkpoint), "sam": sam, "device": self.device})
 
     def load_models(self) -> Models:
-        from mapsam.refinement.backends import build_segmenter
+        from mapsam.refinement.backends import build_sam
 
         device = pick_device(self.device)
         model = load_checkpoint(self.checkpoint, device=device).model
-        return self.models(model, self.checkpoint, build_segmenter(self.cfg.sam), device)
+        return self.models(model, self.checkpoint, build_sam(self.cfg.sam), device)
 
     def run(self, scene_dir: Path, models: Models) -> Path:
         from mapsam.pipeline.run import run_scene

@@ -73,7 +73,7 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.progress import progress
-    from mapsam.refinement.backends import build_segmenter
+    from mapsam.refinement.backends import build_sam
     from mapsam.segmentation.bn_domains import SOURCE, apply_bn_state, resolve_domain, scene_domain
     from mapsam.segmentation.checkpoint import load_checkpoint
 
@@ -96,7 +96,7 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
         domains.pop(domain, None)
     else:
         domains[domain] = domains[start]
-    sam = build_segmenter(run_cfg.sam) if cfg.labels == "refined" else None
+    sam = build_sam(run_cfg.sam) if cfg.labels == "refined" else None
     with owned_folder(out, "online"):
         loop = OnlineLoop(
             ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device, domains, domain

@@ -23,8 +23,7 @@ HELP = "refine pseudo-labels with SAM (calculated or grid prompts)"
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
-    from mapsam.refinement.backends import SegmenterConfig
-    from mapsam.refinement.config import RefineConfig
+    from mapsam.refinement.config import RefineConfig, SamConfig
 
     p = sub.add_parser("refine", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout) holding the colour images")
@@ -42,7 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--overwrite", action="store_true", help="redo frames already refined")
     add_arguments(p, RefineConfig)
-    add_arguments(p, SegmenterConfig)
+    add_arguments(p, SamConfig)
     p.set_defaults(run=run)
 
 
@@ -57,13 +56,13 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline import stages
     from mapsam.pipeline.layout import masks_path
     from mapsam.pipeline.stage_dir import StageDir
-    from mapsam.refinement.backends import SegmenterConfig, build_segmenter
-    from mapsam.refinement.config import RefineConfig, preset_string
+    from mapsam.refinement.backends import build_sam
+    from mapsam.refinement.config import RefineConfig, SamConfig, preset_string
     from mapsam.refinement.embedding_cache import EmbeddingCache
 
     cfg = from_args(RefineConfig, args)
     options = cfg.options()
-    seg_cfg = from_args(SegmenterConfig, args)
+    sam_cfg = from_args(SamConfig, args)
     scene = Scene(args.scene, size=None)
     pseudo = Path(args.pseudo)
     if not pseudo.is_dir():
@@ -77,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     confidence = Path(args.confidence) if args.confidence else None
     with owned_folder(out, "refine"):
-        sam = build_segmenter(seg_cfg)  # once the folder is locked: a second refine stops first
+        sam = build_sam(sam_cfg)  # once the folder is locked: a second refine stops first
         inputs = {
             "color": hashed_digest(scene.root / COLOR_DIR, out / HASH_CACHE),
             "pseudo": stat_digest(pseudo),
@@ -100,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
             "frames_skipped": len(frames) - len(todo),
             "options": preset_string(options),
             "config": to_dict(cfg),
-            "segmenter": {**to_dict(seg_cfg), "model_id": sam.model_id},
+            "segmenter": {**to_dict(sam_cfg), "model_id": sam.model_id},
             "mean_ms_per_frame": {k: round(v, 1) for k, v in timing["ms_per_frame"].items()},
             "mean_prompts_per_frame": round(timing["prompts_per_frame"], 1),
             "embedding_cache": {"hits": cache.hits, "misses": cache.misses},

@@ -9,8 +9,7 @@ from mapsam.data.scene_config import SceneConfig
 from mapsam.errors import InputError
 from mapsam.evaluation.config import EvalConfig
 from mapsam.mapping.config import MapConfig, RenderConfig
-from mapsam.refinement.backends import SegmenterConfig
-from mapsam.refinement.config import RefineConfig
+from mapsam.refinement.config import RefineConfig, SamConfig
 from mapsam.segmentation.config import NetworkConfig
 
 
@@ -38,7 +37,7 @@ class RunConfig:
     map: MapConfig = field(default_factory=MapConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
-    sam: SegmenterConfig = field(default_factory=SegmenterConfig)
+    sam: SamConfig = field(default_factory=SamConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     seed: int = option(0, "seed of every random choice")
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mapsam.camera import Size, format_size, parse_size
+from mapsam.camera import Size, parse_size
 from mapsam.config import option, to_dict
 from mapsam.data.scannet import Scene
 from mapsam.errors import InputError
@@ -113,6 +113,7 @@ def cell_config(base: RunConfig, cell: Cell, scene: Scene) -> RunConfig:
     for key, value in cell.refine:
         setattr(cfg.refine, key, value)
     size = resolve_size(cell.sam_size, scene)
+    # the working size stays the default (None): the cell's stage key is a plain run's
     cfg.refine.sam_size = None if size == scene.working_size else size
     return cfg
 
@@ -134,9 +135,9 @@ class ExperimentJob(RunJob):
         per_cell = {}
         for k, cell in enumerate(progress(self.plan, f"{scene.name}: cells", unit="cell")):
             cfg = cell_config(self.cfg, cell, scene)
-            m = run_scene(scene.root, self.run_root, cfg, models, cache, notices=k == 0)
-            m["sam_size"] = format_size(resolve_size(cell.sam_size, scene))
-            per_cell[cell.name] = m
+            per_cell[cell.name] = run_scene(
+                scene.root, self.run_root, cfg, models, cache, notices=k == 0
+            )
         return per_cell, time.perf_counter() - start
 
 

@@ -48,14 +48,14 @@ class Models:
 
     @classmethod
     def load(cls, cfg: RunConfig) -> Models:
-        from mapsam.refinement.backends import build_segmenter
+        from mapsam.refinement.backends import build_sam
         from mapsam.segmentation.inference import load_labeler
 
         net = cfg.network
         if net.labels_from is not None and net.checkpoint is None:
-            return cls(None, build_segmenter(cfg.sam), None)
+            return cls(None, build_sam(cfg.sam), None)
         labeler, ckpt = load_labeler(net)
-        return cls(labeler, build_segmenter(cfg.sam), file_sha256(ckpt.path))
+        return cls(labeler, build_sam(cfg.sam), file_sha256(ckpt.path))
 
 
 def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
@@ -71,11 +71,6 @@ def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
     return scenes
 
 
-def sam_input_size(cfg: RunConfig, scene: Scene) -> tuple[int, int]:
-    """The size SAM sees a scene's frames at: ``--sam-size``, else the working size."""
-    return tuple(cfg.refine.sam_size) if cfg.refine.sam_size else scene.working_size
-
-
 def check_stage_folders(run_root: Path, scenes: list[Scene], cfg: RunConfig) -> None:
     """Refuse, before the run folder is touched, a stage folder of this run that holds files
     mapsam did not write (see :func:`~mapsam.pipeline.stage_dir.check_stage_folder`)."""
@@ -83,7 +78,7 @@ def check_stage_folders(run_root: Path, scenes: list[Scene], cfg: RunConfig) -> 
     for scene in scenes:
         out = SceneRun(run_root, scene.name)
         folders = [out.map(voxel), out.pseudo(voxel)]
-        folders.append(out.refined(voxel, rc, sam_input_size(cfg, scene), rc.options()))
+        folders.append(out.refined(voxel, rc, rc.sam_input_size(scene.working_size), rc.options()))
         if cfg.network.labels_from is None:
             folders.append(out.deeplab)
         for folder in folders:
@@ -189,7 +184,7 @@ def run_scene(
 
     rc = cfg.refine
     options = rc.options()  # the preset, parsed once for every frame and record
-    sam_size = sam_input_size(cfg, scene)
+    sam_size = rc.sam_input_size(scene.working_size)  # the pseudo-labels' size
     rgb_scene = scene if sam_size == scene.working_size else Scene(scene_dir, size=None)
     refined_dir = out.refined(voxel, rc, sam_size, options)
     refined = StageDir(

@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from mapsam.refinement.segmenter import PromptableSegmenter
     from mapsam.segmentation.inference import Labeler
 
-LabelSource = Path | Literal["gt"] | None
+MapLabels = Path | Literal["gt"] | None
 """What the map fuses: a label folder, the scene's GT, or nothing (geometry only)."""
 
 
@@ -84,7 +84,7 @@ def segment(scene: Scene, ids: list[int], out: Path, labeler: Labeler, log: Fram
     return log.timing()
 
 
-def integrate(scene: Scene, ids: list[int], labels: LabelSource, smap: SemanticMap) -> dict:
+def integrate(scene: Scene, ids: list[int], labels: MapLabels, smap: SemanticMap) -> dict:
     """Fuse the depth of ``ids`` and their labels (a folder's with its confidence, or GT) into
     ``smap``; the caller saves it."""
     start = time.perf_counter()
@@ -170,7 +170,7 @@ def refine(
     also writes which mask labelled each pixel (:func:`masks_path`).
     """
     from mapsam.io import write_image, write_json
-    from mapsam.refinement.overlap import FrameInputs, refine_frames
+    from mapsam.refinement.encoder_pipeline import FrameInputs, refine_frames
     from mapsam.refinement.refiner import check_same_aspect
 
     def load(i: int) -> FrameInputs:

@@ -2,9 +2,11 @@
 
 Entry points: :func:`prepare_frame` (embed a frame once), :func:`refine` (one strategy on a
 prepared frame), :func:`refine_image` (both in one call), :class:`RefineConfig` (strategy,
-thesis preset, overrides and rejection switches) and the backends ``MinisamSegmenter``
-(default, ONNX), ``MinisamTorchSegmenter`` (the same weights in torch at another encoder input
-size) and ``Sam2Segmenter`` (``sam2`` package, user-given weights).
+thesis preset, overrides and rejection switches) and the backends that
+:class:`~mapsam.refinement.config.SamConfig` names and
+:func:`~mapsam.refinement.backends.build_sam` builds: ``MinisamSegmenter`` (default, ONNX),
+``MinisamTorchSegmenter`` (the same weights in torch at another encoder input size) and
+``Sam2Segmenter`` (``sam2`` package, user-given weights).
 """
 
 from mapsam.refinement.config import RefineConfig, StrategyOptions, parse_preset

@@ -9,8 +9,9 @@ mIoU before and after is reported as a sanity check, not as a result. Means are 
 Before and after in one run: ``decoder_one_per_call_ms`` decodes the same prompts again one per
 decoder call (the decoder as shipped) and ``one_per_call_total_ms`` is the frame's sequential
 total with it. ``overlapped_ms_per_frame`` runs the same frames through the pipeline's loop,
-which embeds the next frame while this one decodes (:mod:`mapsam.refinement.overlap`): the mean
-time between consecutive refined frames after the first, i.e. a long run's wall time per frame.
+which embeds the next frame while this one decodes (:mod:`mapsam.refinement.encoder_pipeline`):
+the mean time between consecutive refined frames after the first, i.e. a long run's wall time
+per frame.
 Every figure is measured for each ``--encoder-sizes`` entry (1024: onnxruntime; others: the same
 weights in torch, :mod:`mapsam.refinement.minisam_torch`), one after the other in one run.
 """
@@ -27,9 +28,9 @@ import numpy as np
 from mapsam.camera import Size, format_size, parse_size
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
+from mapsam.refinement.encoder_pipeline import FrameInputs, refine_frames
 from mapsam.refinement.minisam import INPUT_SIZE, MAX_BATCH
 from mapsam.refinement.minisam_torch import TORCH_BATCH
-from mapsam.refinement.overlap import FrameInputs, refine_frames
 from mapsam.refinement.refiner import prepare_frame, refine
 from mapsam.refinement.segmenter import available_cores
 from mapsam.refinement.shapes import blocky, render_shapes

@@ -6,7 +6,7 @@ square of the side. At ``encoder_size`` 512 the encoder and the decoder do about
 the work (the decoder attends over 32x32 instead of 64x64 image tokens). The weights are the
 shipped ONNX files' (:mod:`mapsam.refinement.onnx_weights`); at 1024 this reproduces the
 onnxruntime backend to float rounding (tested), but onnxruntime is faster at its traced size,
-so :func:`mapsam.refinement.backends.build_segmenter` uses this only for other sizes.
+so :func:`mapsam.refinement.backends.build_sam` uses this only for other sizes.
 
 Prompts of one kind decode in batches of ``max_batch`` (the image-side work of the first
 attention layer is done once per image); masks come back at the embedded image's size.
@@ -82,7 +82,7 @@ class MinisamTorchSegmenter(PromptableSegmenter):
 
     def predict(self, embedding: ImageEmbedding, prompts: Sequence[Prompt]) -> MaskBatch:
         """Decoded on one CPU thread: as fast as on two, and it leaves the other core to the
-        next frame's encoder (mapsam.refinement.overlap)."""
+        next frame's encoder (mapsam.refinement.encoder_pipeline)."""
         with single_threaded() if self.device.type == "cpu" else contextlib.nullcontext():
             return self._predict(embedding, prompts)
 

@@ -8,7 +8,8 @@ may differ in size only by a common scale (same aspect ratio within 1%).
 
 :func:`prepare_frame` embeds a frame once; :func:`refine` may then run any number of strategies
 and presets on the same :class:`FramePredictor`. Over a sequence of frames,
-:func:`mapsam.refinement.overlap.refine_frames` embeds the next frame while this one decodes.
+:func:`mapsam.refinement.encoder_pipeline.refine_frames` embeds the next frame while this one
+decodes.
 """
 
 from __future__ import annotations
@@ -199,8 +200,7 @@ def embed_for_refining(
     rgb = check_rgb(rgb, "colour image")
     pseudo = nyu40.check_label_image(pseudo, "pseudo-label")
     check_same_aspect(_size_of(rgb), _size_of(pseudo), "colour image and pseudo-label")
-    size = tuple(cfg.sam_size) if cfg.sam_size else _size_of(pseudo)
-    return prepare_frame(segmenter, rgb, size, cache)
+    return prepare_frame(segmenter, rgb, cfg.sam_input_size(_size_of(pseudo)), cache)
 
 
 def refine_image(

@@ -7,7 +7,7 @@ embedding and the two high-resolution levels) as numpy arrays, so it caches like
 Decoding puts them back into a ``SAM2ImagePredictor`` (its ``_features`` state, the only way
 to predict without re-running the encoder) and decodes prompts of one kind as one batch. Two
 predictors share the model, one for embedding and one for decoding, so that a worker thread can
-embed the next frame while this one decodes (:mod:`mapsam.refinement.overlap`).
+embed the next frame while this one decodes (:mod:`mapsam.refinement.encoder_pipeline`).
 """
 
 from __future__ import annotations
