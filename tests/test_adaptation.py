@@ -20,6 +20,7 @@ from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import write_labels
+from mapsam.data.scene_config import SceneConfig
 from mapsam.errors import InputError
 from mapsam.io import write_json
 from mapsam.pipeline.layout import SceneRun
@@ -101,7 +102,7 @@ def config(labels_run: Path, **replay) -> AdaptConfig:
         recipe="sequential-replay",
         labels="refined",
         labels_from=labels_run,
-        size=SIZE,
+        scene=SceneConfig(size=SIZE),
         train=TrainConfig(epochs=2, batch_size=4, lr=1e-3, device="cpu"),
         replay=ReplayConfig(replay=4, source_fraction=0.5, **replay),
     )
@@ -281,7 +282,7 @@ def test_without_labels_from_each_scene_is_labelled_by_the_pipeline(inputs, tmp_
     run_cfg.map.voxel_size = 0.1
     write_json(tmp_path / "pipeline.json", to_dict(run_cfg))
     cfg = config(None)
-    cfg.size, cfg.pipeline_config = size, tmp_path / "pipeline.json"
+    cfg.scene.size, cfg.pipeline_config = size, tmp_path / "pipeline.json"
     rec = adapt_sequence(scenes, ckpt, tmp_path / "run", cfg)
     first, second = rec["steps"]
     assert Path(first["labels"]).parent == tmp_path / "run" / "labels" / "target-A_0"

@@ -70,7 +70,8 @@ def test_every_command_shows_the_defaults_of_its_configs(commands):
             for action in group._group_actions:
                 in_groups.add(action.dest)
                 assert action.default == expected[action.dest], (name, action.dest)
-                assert "(default: " in action.help, (name, action.dest)
+                told = "(required)" if action.required else "(default: "
+                assert told in action.help, (name, action.dest)
                 checked += 1
         for action in parser._actions:
             if action.dest in in_groups or action.dest not in declared or not action.option_strings:
@@ -82,6 +83,26 @@ def test_every_command_shows_the_defaults_of_its_configs(commands):
                 mismatched.append((name, action.dest, action.default))
     assert mismatched == [], mismatched
     assert checked > 300
+
+
+def test_stage_flags_are_config_fields(commands):
+    """The flags that were hand-written once come from their configs' fields now."""
+    classes = config_classes()
+    stage = {"every", "device", "map_threads"}
+    wanted = {
+        "info": {"every"},
+        "segment": {"every"},
+        "evaluate": {"every"},
+        "map": stage,
+        "render": stage,
+        "online": {"checkpoint", "bn_domain"},
+        "adapt": {"size", "label_map"},
+    }
+    for name, dests in wanted.items():
+        groups = [g for g in commands[name]._action_groups if g.title in classes]
+        assert dests <= {a.dest for g in groups for a in g._group_actions}, name
+    checkpoint = next(a for a in commands["online"]._actions if a.dest == "checkpoint")
+    assert checkpoint.required
 
 
 def test_the_voxel_flag_is_spelled_alike_everywhere(commands):

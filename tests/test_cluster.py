@@ -171,6 +171,7 @@ def test_independent_adaptation_labels_on_ray_as_here(ray_instance, inputs, tmp_
     from mapsam.adaptation.layout import LABELS_DIR
     from mapsam.adaptation.sequence import adapt_sequence
     from mapsam.config import to_dict
+    from mapsam.data.scene_config import SceneConfig
     from mapsam.io import write_json
     from mapsam.segmentation.config import TrainConfig
 
@@ -179,7 +180,7 @@ def test_independent_adaptation_labels_on_ray_as_here(ray_instance, inputs, tmp_
     cfg = AdaptConfig(
         mode="independent",
         pipeline_config=tmp_path / "pipeline.json",
-        size=SIZE,
+        scene=SceneConfig(size=SIZE),
         train=TrainConfig(epochs=1, batch_size=2, device="cpu"),
         replay=ReplayConfig(replay=0, source_fraction=0),
     )

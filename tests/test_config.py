@@ -3,6 +3,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import pytest
+
 from mapsam.config import add_arguments, from_args, option, to_dict
 
 
@@ -43,6 +45,20 @@ def test_help_shows_defaults():
     add_arguments(p, Outer)
     text = p.format_help()
     assert "voxel size in metres (default: 0.05)" in text and "(default: 320x240)" in text
+
+
+@dataclass
+class Needs:
+    model: Path | None = option(None, "the model", required=True)
+
+
+def test_a_required_field_must_be_given_and_is_never_none():
+    p = argparse.ArgumentParser()
+    add_arguments(p, Needs)
+    with pytest.raises(SystemExit):
+        p.parse_args([])
+    assert "the model (required)" in p.format_help()
+    assert from_args(Needs, p.parse_args(["--model", "none"])).model == Path("none")
 
 
 def test_none_turns_an_optional_setting_off():

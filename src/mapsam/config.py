@@ -28,11 +28,14 @@ def option(
     help: str,
     choices: tuple | None = None,
     aliases: tuple[str, ...] = (),
+    required: bool = False,
     **kw: Any,
 ) -> Any:
     """A dataclass field with CLI help (and optional choices and other spellings of its flag,
-    e.g. ``aliases=("--voxel",)``, so that every command accepts the same words)."""
-    meta = {"help": help, "choices": choices, "aliases": aliases}
+    e.g. ``aliases=("--voxel",)``, so that every command accepts the same words). A
+    ``required`` flag must be given on the command line and cannot be turned off with 'none';
+    ``default`` then stands only for configs built in code or read from a record."""
+    meta = {"help": help, "choices": choices, "aliases": aliases, "required": required}
     if isinstance(default, list | dict):
         return dataclasses.field(default_factory=lambda: type(default)(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta, **kw)
@@ -86,8 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
         seen.add(f.name)
         flags = ("--" + f.name.replace("_", "-"), *f.metadata.get("aliases", ()))
         inner, optional = _unwrap_optional(tp)
+        required = f.metadata.get("required", False)
         shown = format_size(default) if inner == tuple[int, int] and default else default
-        help_text = f"{f.metadata.get('help', '')} (default: {shown})"
+        told = "required" if required else f"default: {shown}"
+        help_text = f"{f.metadata.get('help', '')} ({told})"
         choices = f.metadata.get("choices")
         if typing.get_origin(inner) is typing.Literal:
             choices = typing.get_args(inner)
@@ -96,6 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
                 *flags,
                 dest=f.name,
                 action=argparse.BooleanOptionalAction,
+                required=required,
                 default=default,
                 help=help_text,
             )
@@ -106,6 +112,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
                 dest=f.name,
                 type=_parser_for(elem),
                 nargs="*",
+                required=required,
                 default=default,
                 help=help_text,
             )
@@ -114,9 +121,10 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, .
             group.add_argument(
                 *flags,
                 dest=f.name,
-                type=_or_none(parse) if optional and not choices else parse,
+                type=_or_none(parse) if optional and not (choices or required) else parse,
                 default=default,
                 choices=choices,
+                required=required,
                 help=help_text,
             )
 
@@ -168,6 +176,8 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 DEVICE_NAME = re.compile(r"auto|cpu|cuda(:\d+)?")
+DEVICE_HELP = "auto, cpu, cuda or cuda:N"
+"""Help of a torch device field: the names :func:`check_device_name` accepts."""
 MAX_SEED = 2**32 - 1
 """numpy's legacy seed takes 32 bits, so every larger seed would alias a smaller one."""
 

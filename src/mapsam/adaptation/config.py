@@ -18,9 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args
 
-from mapsam.camera import Size
 from mapsam.config import option
-from mapsam.data.scannet import DEFAULT_SIZE
+from mapsam.data.scene_config import SceneConfig
 from mapsam.errors import InputError
 from mapsam.mapping.config import MapConfig
 from mapsam.refinement.backends import SegmenterConfig
@@ -165,10 +164,7 @@ class AdaptConfig:
     pipeline_config: Path | None = option(
         None, "RUN/config.json of `mapsam run` giving map/refine settings when labelling here"
     )
-    size: Size = option(DEFAULT_SIZE, "working resolution WIDTHxHEIGHT of training and scoring")
-    label_map: Path | None = option(
-        None, "ScanNet's scannetv2-labels.combined.tsv, for scenes whose GT holds raw ScanNet ids"
-    )
+    scene: SceneConfig = field(default_factory=SceneConfig)
     train: TrainConfig = field(default_factory=_adapt_train)
     augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(crop=None))
     replay: ReplayConfig = field(default_factory=ReplayConfig)
@@ -294,8 +290,15 @@ class OnlineConfig:
 
 @dataclass
 class OnlineRunConfig:
-    """Everything ``mapsam online`` is told: the loop, the map, refinement and SAM."""
+    """Everything ``mapsam online`` is told: the model it starts from, the loop, the map,
+    refinement and SAM."""
 
+    checkpoint: Path | None = option(None, "the model to start from", required=True)
+    bn_domain: str = option(
+        "auto",
+        "per-domain set of an adapted checkpoint to start from: auto (the stream's domain when "
+        "the checkpoint holds it, else the source's), source, or a domain name",
+    )
     online: OnlineConfig = field(default_factory=OnlineConfig)
     map: MapConfig = field(default_factory=MapConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)

@@ -65,7 +65,7 @@ def labelling_config(cfg: AdaptConfig) -> RunConfig:
         path = cfg.labels_from / CONFIG_FILE
     record = read_json(path, "pipeline config") if path else {}
     run_cfg = from_args(RunConfig, record)
-    run_cfg.frames.size, run_cfg.frames.label_map = cfg.size, cfg.label_map
+    run_cfg.frames.size, run_cfg.frames.label_map = cfg.scene.size, cfg.scene.label_map
     return run_cfg
 
 

@@ -165,6 +165,21 @@ class AdaptRun:
         return self.labeller(scene.root, self.model, weights, round_)
 
 
+def trained_settings(cfg: AdaptConfig) -> dict[str, Any]:
+    """What a scene's checkpoint records of ``cfg``, so that only a run of the same settings
+    resumes it. Merging comes after training, so the share is not part of what trains: a run
+    at another --merge reuses these checkpoints (copy the run folder) and only scores. The
+    scene settings stay flat, as checkpoints held them before adapt.json nested them under
+    ``scene``, so that the checkpoints of earlier runs still resume."""
+    settings: dict[str, Any] = {}
+    for name, value in to_dict(cfg).items():
+        if name == "scene":
+            settings.update(value)
+        elif name not in ("merge", "rounds"):
+            settings[name] = value
+    return settings
+
+
 def adapt_scene(
     run: AdaptRun,
     k: int,
@@ -209,10 +224,8 @@ def adapt_scene(
         order_seed = k if cfg.mode == "sequential" else 0
         plan = mixed_plan(len(current), len(pool), cfg.replay.mix, train_cfg.seed, order_seed)
         target = checkpoint_path(run.root, k, scene.name, r)
-        # Merging comes after training, so the share is not part of what trains: a run at
-        # another --merge reuses these checkpoints (copy the run folder) and only scores.
         run_record = {
-            "adapt": {n: v for n, v in to_dict(cfg).items() if n not in ("merge", "rounds")},
+            "adapt": trained_settings(cfg),
             "position": k,
             "scene": str(scene.root.resolve()),
             "scene_id": scene_id(scene),
@@ -312,10 +325,7 @@ def adapt_sequence(
     if len(scene_dirs) == 0:
         raise InputError("no scenes to adapt on")
 
-    def read(d: str | Path) -> Scene:
-        return Scene(d, size=cfg.size, label_map=cfg.label_map)
-
-    scenes = [read(d) for d in scene_dirs]
+    scenes = [cfg.scene.open(d) for d in scene_dirs]
     names = [s.name for s in scenes]
     if len(set(names)) != len(names):
         raise InputError(f"scene folder names must be unique, got {names}")
@@ -326,7 +336,7 @@ def adapt_sequence(
     params = train_domain_only(model, cfg.train_params)
     source_train = recorded_scenes(source_train, ckpt.config, "scenes")
     source_val = recorded_scenes(source_val, ckpt.config, "val_scenes")
-    sources = [read(d) for d in source_train]
+    sources = [cfg.scene.open(d) for d in source_train]
     val_sets = {s.name: scene_frames(s, select_frames(s).validation) for s in scenes}
     run = AdaptRun(
         root=root,
@@ -337,7 +347,7 @@ def adapt_sequence(
         params=params,
         source_bn=bn_state(model, params),
         source_frames=[f for s in sources for f in scene_frames(s, select_frames(s).valid)],
-        source_val=[f for s in (read(d) for d in source_val) for f in scene_frames(s)],
+        source_val=[f for s in map(cfg.scene.open, source_val) for f in scene_frames(s)],
         val_sets=val_sets,
         labeller=None,
         label_dirs=None,

@@ -17,33 +17,14 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     add_arguments(parser, SceneConfig)
 
 
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+def add_map_stage_arguments(parser: argparse.ArgumentParser) -> None:
+    """What ``mapsam map`` and ``render`` share: which frames, the torch device and threads of
+    the map loops (:class:`~mapsam.mapping.config.MapStageConfig`), ``--json`` and the scene
+    flags."""
+    from mapsam.config import add_arguments
+    from mapsam.mapping.config import MapStageConfig
 
-
-def add_every_argument(parser: argparse.ArgumentParser, what: str) -> None:
-    """``--every K``: the command's stage takes every k-th tracked frame."""
-    parser.add_argument(
-        "--every", type=positive_int, default=1, help=f"{what} every k-th frame (default: 1)"
-    )
-
-
-def add_map_stage_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
-    """What ``mapsam map`` and ``render`` share: which frames, the torch device, the map
-    loops' threads, the scene flags and ``--json``."""
-    add_every_argument(parser, verb)
-    parser.add_argument(
-        "--device", default="auto", help="auto, cpu, cuda or cuda:N (default: auto)"
-    )
-    parser.add_argument(
-        "--map-threads",
-        type=int,
-        default=1,
-        help="CPU threads of the compiled map loops (default: 1; the same map for any count)",
-    )
+    add_arguments(parser, MapStageConfig)
     parser.add_argument(
         "--json", action="store_true", help="print the run record as one JSON object"
     )
@@ -53,11 +34,9 @@ def add_map_stage_arguments(parser: argparse.ArgumentParser, verb: str) -> None:
 def open_scene(path: str, args: argparse.Namespace):
     """The scene at ``path``, read as the scene flags say."""
     from mapsam.config import from_args
-    from mapsam.data.scannet import Scene
     from mapsam.data.scene_config import SceneConfig
 
-    cfg = from_args(SceneConfig, args)
-    return Scene(path, size=cfg.size, label_map=cfg.label_map)
+    return from_args(SceneConfig, args).open(path)
 
 
 def print_json(obj: Any) -> None:

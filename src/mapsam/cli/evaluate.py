@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from mapsam.cli.common import add_every_argument, add_scene_arguments, print_json
+from mapsam.cli.common import add_scene_arguments, print_json
 
 HELP = "score a DeepLabV3 checkpoint on scenes with GT, per domain (the domain-shift table)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
+    from mapsam.data.selection import SelectionConfig
     from mapsam.segmentation.config import NetworkConfig
     from mapsam.segmentation.scoring import GROUPINGS
 
@@ -30,7 +31,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         choices=GROUPINGS,
         help="domain (the scene's mapsam.json, else its name before the last _), scene, or all",
     )
-    add_every_argument(p, "score")
+    add_arguments(p, SelectionConfig)
     p.add_argument("--out", default=None, help="also write the result as JSON here")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(run=run)
@@ -38,15 +39,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args
+    from mapsam.data.scene_config import SceneConfig
+    from mapsam.data.selection import SelectionConfig
     from mapsam.io import write_json
     from mapsam.segmentation.config import NetworkConfig
     from mapsam.segmentation.inference import load_labeler
     from mapsam.segmentation.scoring import format_table, score_groups
 
+    every = from_args(SelectionConfig, args).validate().every
     labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
-    result = score_groups(
-        labeler, args.scenes, args.group_by, args.every, args.size, args.label_map
-    )
+    result = score_groups(labeler, args.scenes, args.group_by, every, from_args(SceneConfig, args))
     result = {"checkpoint": str(ckpt.path), "backbone": ckpt.backbone, **result}
     if args.out:
         write_json(args.out, result)

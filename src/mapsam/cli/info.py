@@ -7,16 +7,19 @@ import sys
 
 import numpy as np
 
-from mapsam.cli.common import add_every_argument, add_scene_arguments, print_json
+from mapsam.cli.common import add_scene_arguments, open_scene, print_json
 
 HELP = "summarise a ScanNet-layout scene (frames, poses, sizes, depth statistics, GT)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.config import add_arguments
+    from mapsam.data.selection import SelectionConfig
+
     p = sub.add_parser("info", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
     add_scene_arguments(p)
-    add_every_argument(p, "take")
+    add_arguments(p, SelectionConfig)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
@@ -80,16 +83,17 @@ def scale_line(depth_scale: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mapsam.data.scannet import Scene
-    from mapsam.data.selection import require_frames, select_frames
+    from mapsam.config import from_args
+    from mapsam.data.selection import SelectionConfig, require_frames, select_frames
     from mapsam.errors import InputError
 
-    scene = Scene(args.scene, size=args.size, label_map=args.label_map)
+    every = from_args(SelectionConfig, args).validate().every
+    scene = open_scene(args.scene, args)
     try:  # the checks run makes before any work: what it refuses, info does not pass
         scene.check_files(require_frames(scene, select_frames(scene, read_gt=False)).frames)
     except InputError as e:
         raise InputError(f"{e} (run, map and the other commands refuse this scene)") from None
-    summary = scene_summary(scene, every=args.every)
+    summary = scene_summary(scene, every=every)
     if args.json:
         print_json(summary)
         return 0

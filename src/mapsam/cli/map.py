@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="map file to write (.npz); mesh (.ply) and record (.json) beside",
     )
     p.add_argument("--no-mesh", action="store_true", help="do not export the mesh")
-    add_map_stage_arguments(p, "integrate")
+    add_map_stage_arguments(p)
     add_arguments(p, MapConfig)
     p.set_defaults(run=run)
 
@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.device import pick_device
     from mapsam.io import remove_stale_temporaries, write_json
     from mapsam.mapping import MapConfig, SemanticMap
+    from mapsam.mapping.config import MapStageConfig
     from mapsam.mapping.storage import (
         RECORD_KIND,
         check_map_target,
@@ -74,13 +75,14 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline import stages
 
     start = time.perf_counter()  # end to end: reading the scene, integrating, saving, the mesh
+    stage = from_args(MapStageConfig, args).validate()
     out = check_map_target(Path(args.out), mesh=not args.no_mesh)
     old_mesh = recorded_mesh(out)  # the mesh of the map this one replaces
     cfg = from_args(MapConfig, args).validate()
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
-    smap = SemanticMap(cfg, pick_device(args.device), threads=args.map_threads)
-    sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
+    smap = SemanticMap(cfg, pick_device(stage.device), threads=stage.map_threads)
+    sel = require_frames(scene, select_frames(scene, every=stage.every, read_gt=False))
     scene.check_files(sel.frames)
     warning = check_scene_depth(scene, sel.frames)
     if warning:
@@ -104,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
         "record": RECORD_KIND,
         "scene": str(scene.root),
         "labels": args.labels,
-        "every": args.every,
+        "every": stage.every,
         "map": str(out),
         "mesh": None if args.no_mesh else str(mesh_path),
         "mesh_stamp": None if args.no_mesh else file_stamp(mesh_path),

@@ -31,16 +31,9 @@ def add_online_arguments(p: argparse.ArgumentParser, out_required: bool = True) 
     from mapsam.data.rosbag.options import BagSync, BagTopics
 
     p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
-    p.add_argument("--checkpoint", required=True, help="the model to start from")
     p.add_argument("--out", required=out_required, help="folder for model.pt, map and online.json")
     add_scene_arguments(p)
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
-    p.add_argument(
-        "--bn-domain",
-        default="auto",
-        help="per-domain set of an adapted checkpoint to start from: auto (the stream's "
-        "domain when the checkpoint holds it, else the source's), source, or a domain name",
-    )
     # a stream has no epochs and no known length for a learning-rate schedule
     skip = ("epochs", "workers", "poly_power", "warmup_steps")
     add_arguments(p, OnlineRunConfig, skip=skip)
@@ -82,10 +75,10 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     source = open_source(args.source, args)
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
-    ckpt = load_checkpoint(args.checkpoint, device=device)
+    ckpt = load_checkpoint(run_cfg.checkpoint, device=device)
     domain = scene_domain(source) if isinstance(source, Scene) else cfg.domain
     domains = dict(ckpt.bn_domains)
-    wanted = args.bn_domain
+    wanted = run_cfg.bn_domain
     if wanted == "auto":
         wanted = domain if domain in domains else SOURCE
     start = resolve_domain(domains, wanted)  # an unknown name is refused, listing those held
@@ -118,7 +111,7 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
         scored = [s.to_dict() for s in loop.scored]
         record = {
             "source": str(Path(args.source).resolve()),
-            "checkpoint": str(Path(args.checkpoint).resolve()),
+            "checkpoint": str(run_cfg.checkpoint.resolve()),
             "domain": domain,
             "started_from": start,
             "config": to_dict(run_cfg),

@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="render a map into a scene other than the one it was built from (refused without)",
     )
-    add_map_stage_arguments(p, "render")
+    add_map_stage_arguments(p)
     add_arguments(p, RenderConfig)
     p.set_defaults(run=run)
 
@@ -70,27 +70,28 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.device import pick_device
     from mapsam.io import write_json
     from mapsam.mapping import SemanticMap
-    from mapsam.mapping.config import RenderConfig
+    from mapsam.mapping.config import MapStageConfig, RenderConfig
     from mapsam.mapping.storage import load_meta
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
     from mapsam.pipeline.stage_dir import Tally
 
-    device = pick_device(args.device)
+    stage = from_args(MapStageConfig, args).validate()
+    device = pick_device(stage.device)
     scene = open_scene(args.scene, args)
     check_map_scene(args.map, load_meta(args.map).get("scene_id"), scene, args.other_scene)
     out = Path(args.out)
-    sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
+    sel = require_frames(scene, select_frames(scene, every=stage.every, read_gt=False))
     render_cfg = from_args(RenderConfig, args)
     with owned_folder(out, "render"):
-        smap = SemanticMap.load(args.map, device, threads=args.map_threads)  # once locked
+        smap = SemanticMap.load(args.map, device, threads=stage.map_threads)  # once locked
         summary = stages.render(scene, sel.frames, out, render_cfg, smap, Tally(), args.depth)
         seconds = summary["seconds"]
         record = {
             "map": str(args.map),
             "scene": str(scene.root),
             "size": format_size(scene.working_size),
-            "every": args.every,
+            "every": stage.every,
             **to_dict(render_cfg),
             "frames": len(sel.frames),
             "skipped_pose": len(sel.skipped_pose),

@@ -52,14 +52,13 @@ def run(args: argparse.Namespace) -> int:
 
     from mapsam.config import from_args
     from mapsam.data.depth_check import check_scene_depth
-    from mapsam.data.scannet import Scene
     from mapsam.pipeline.config import RunConfig
     from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.pipeline.run import run_pipeline
 
     cfg = from_args(RunConfig, args)
     for scene_dir in args.scenes:
-        scene = Scene(scene_dir, size=cfg.frames.size)
+        scene = cfg.frames.open(scene_dir)
         warning = check_scene_depth(scene)
         if warning:
             print(f"warning: {scene.root}: {warning}", file=sys.stderr)

@@ -11,19 +11,20 @@ from __future__ import annotations
 
 import argparse
 
-from mapsam.cli.common import add_every_argument, add_scene_arguments, print_json
+from mapsam.cli.common import add_scene_arguments, print_json
 
 HELP = "label a scene's frames with DeepLabV3 or an ONNX network (PNGs + confidence)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
+    from mapsam.data.selection import SelectionConfig
     from mapsam.segmentation.config import NetworkConfig, OnnxConfig
 
     p = sub.add_parser("segment", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
     p.add_argument("--out", required=True, help="output folder for <frame_id>.png labels")
-    add_every_argument(p, "take")
+    add_arguments(p, SelectionConfig)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     add_scene_arguments(p)
     add_arguments(p, NetworkConfig, skip=("labels_from",))
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args
     from mapsam.data.fingerprint import scene_id
-    from mapsam.data.selection import require_frames, select_frames
+    from mapsam.data.selection import SelectionConfig, require_frames, select_frames
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.pipeline import stages
@@ -98,9 +99,10 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline.stage_dir import Tally
     from mapsam.segmentation.config import NetworkConfig
 
+    every = from_args(SelectionConfig, args).validate().every
     scene = open_scene(args.scene, args)
     from_args(NetworkConfig, args).validate()  # a bad value stops before the folder is made
-    frames = require_frames(scene, select_frames(scene, every=args.every, read_gt=False)).frames
+    frames = require_frames(scene, select_frames(scene, every=every, read_gt=False)).frames
     scene.check_files(frames)
     out = Path(args.out)
     with owned_folder(out, "segment"):
@@ -109,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         summary = {
             **about,
             "working_size": format_size(scene.working_size),
-            "every": args.every,
+            "every": every,
             "scene": str(scene.root),
             "scene_id": scene_id(scene),
             "frames": len(frames),

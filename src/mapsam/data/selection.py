@@ -4,15 +4,32 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from mapsam.camera import is_finite_pose
+from mapsam.config import option
 from mapsam.data.scannet import COLOR_DIR, Scene
 from mapsam.errors import InputError
 
 EVAL_FRACTION = 0.8
 """The protocol evaluates on the first 80% of valid frames; the rest validate adaptation."""
+
+SelectionT = TypeVar("SelectionT", bound="SelectionConfig")
+
+
+@dataclass
+class SelectionConfig:
+    """Which frames a one-stage command (info, segment, evaluate, map, render) takes."""
+
+    every: int = option(1, "take every k-th frame of the scene")
+
+    def validate(self: SelectionT) -> SelectionT:
+        """Raise InputError for a stride that selects no frame, before any work starts."""
+        if self.every < 1:
+            raise InputError(f"--every must be >= 1, got {self.every}")
+        return self
 
 
 @dataclass(frozen=True)

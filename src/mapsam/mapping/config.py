@@ -7,7 +7,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 from mapsam import labels as nyu40
-from mapsam.config import option
+from mapsam.config import DEVICE_HELP, option
+from mapsam.data.selection import SelectionConfig
 from mapsam.errors import InputError
 
 
@@ -116,6 +117,17 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         check_sigma(self.smoothing_sigma)
+
+
+@dataclass
+class MapStageConfig(SelectionConfig):
+    """Which frames ``mapsam map`` and ``render`` take and where their map loops run: not saved
+    in the map file (:class:`MapConfig` is), so the command's record says them."""
+
+    device: str = option("auto", DEVICE_HELP)
+    map_threads: int = option(
+        1, "CPU threads of the compiled map loops (the same map for any count)"
+    )
 
 
 def check_sigma(sigma: float) -> float:

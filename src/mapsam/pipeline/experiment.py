@@ -129,7 +129,7 @@ class ExperimentJob(RunJob):
         from mapsam.refinement import EmbeddingCache
 
         start = time.perf_counter()
-        scene = Scene(scene_dir, size=self.cfg.frames.size, label_map=self.cfg.frames.label_map)
+        scene = self.cfg.frames.open(scene_dir)
         cache = EmbeddingCache(max_items=2 * len(scene) + 2)
         per_cell = {}
         for k, cell in enumerate(progress(self.plan, f"{scene.name}: cells", unit="cell")):

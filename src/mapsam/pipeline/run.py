@@ -65,7 +65,7 @@ def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
     names = [Path(d).name for d in scene_dirs]
     if len(set(names)) != len(names):
         raise InputError(f"scene folder names must be unique within a run, got {names}")
-    scenes = [Scene(d, size=cfg.frames.size, label_map=cfg.frames.label_map) for d in scene_dirs]
+    scenes = [cfg.frames.open(d) for d in scene_dirs]
     for scene in scenes:
         scene.check_files(require_frames(scene, select_frames(scene, read_gt=False)).frames)
     return scenes
@@ -107,7 +107,7 @@ def run_scene(
     from mapsam.refinement import EmbeddingCache
 
     fc = cfg.frames
-    scene = Scene(scene_dir, size=fc.size, label_map=fc.label_map)
+    scene = fc.open(scene_dir)
     out = SceneRun(run_root, scene.name)
     sel = require_frames(scene, select_frames(scene))
     fingerprint = SceneFingerprint.of(scene, out.root / HASH_CACHE)

@@ -149,7 +149,6 @@ def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes |
     has GT validation frames."""
     from mapsam.adaptation.config import AdaptConfig
     from mapsam.config import from_args
-    from mapsam.data.scannet import Scene
     from mapsam.data.selection import select_frames, spread
     from mapsam.evaluation import ConfusionMatrix
     from mapsam.segmentation.checkpoint import load_checkpoint
@@ -159,7 +158,7 @@ def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes |
     source = load_checkpoint(rec["checkpoint"]).model
     rows = []
     for step, scene_dir in zip(rec["steps"], rec["scenes"], strict=True):
-        scene = Scene(scene_dir, size=cfg.size, label_map=cfg.label_map)
+        scene = cfg.scene.open(scene_dir)
         frames = spread(select_frames(scene).validation, per_scene)
         if step["after"] is None or not frames:
             continue

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 from mapsam.camera import Size
-from mapsam.config import check_device_name, option
+from mapsam.config import DEVICE_HELP, check_device_name, option
 from mapsam.errors import InputError
 
 BACKBONES = ("efficientnet_lite0", "mobilenet_v3_large", "resnet101")
@@ -130,7 +130,7 @@ class TrainConfig:
         False, "keep batch-norm statistics fixed (fine-tuning on few, small batches)"
     )
     seed: int = option(0, "seed of initialisation, order and augmentation")
-    device: str = option("auto", "auto, cpu, cuda or cuda:N")
+    device: str = option("auto", DEVICE_HELP)
     workers: int = option(0, "data loader processes (0 = in the training process)")
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from mapsam import labels as nyu40
 from mapsam.data.scannet import Scene
+from mapsam.data.scene_config import SceneConfig
 from mapsam.data.selection import select_frames
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
@@ -44,18 +45,19 @@ def score_groups(
     scenes: Sequence[str | Path],
     group_by: str = "domain",
     every: int = 1,
-    size: tuple[int, int] = (320, 240),
-    label_map: str | Path | None = None,
+    scene_cfg: SceneConfig | None = None,
 ) -> dict[str, Any]:
     """Confusion summaries per group, the shared classes, and each group's drop from the
-    ``source`` group (when one is scored)."""
+    ``source`` group (when one is scored); every scene read as ``scene_cfg`` says (default:
+    SceneConfig's)."""
+    scene_cfg = scene_cfg or SceneConfig()
     if group_by not in GROUPINGS:
         raise InputError(f"group by {group_by!r}: choose one of {', '.join(GROUPINGS)}")
     matrices: dict[str, ConfusionMatrix] = {}
     frames: dict[str, int] = {}
     members: dict[str, list[str]] = {}
     for path in scenes:
-        scene = Scene(path, size=size, label_map=label_map)
+        scene = scene_cfg.open(path)
         ids = select_frames(scene, every=every).valid
         if not ids:
             raise InputError(f"{scene.root}: no frame with GT labels to score")
