@@ -70,7 +70,8 @@ def check_config_groups(name: str, parser: argparse.ArgumentParser, classes: dic
         for action in group._group_actions:
             in_groups.add(action.dest)
             assert action.default == expected[action.dest], (name, action.dest)
-            assert "(default: " in action.help, (name, action.dest)
+            told = "(required)" if action.required else "(default: "
+            assert told in action.help, (name, action.dest)
     return in_groups
 
 
@@ -111,6 +112,26 @@ def test_every_bench_shows_its_help(stage, capsys):
         main(["bench", stage, "--help"])
     assert exit_.value.code == 0
     assert capsys.readouterr().out.startswith(f"usage: mapsam bench {stage} ")
+
+
+def test_stage_flags_are_config_fields(commands):
+    """The flags that were hand-written once come from their configs' fields now."""
+    classes = config_classes()
+    stage = {"every", "device", "map_threads"}
+    wanted = {
+        "info": {"every"},
+        "segment": {"every"},
+        "evaluate": {"every"},
+        "map": stage,
+        "render": stage,
+        "online": {"checkpoint", "bn_domain"},
+        "adapt": {"size", "label_map"},
+    }
+    for name, dests in wanted.items():
+        groups = [g for g in commands[name]._action_groups if g.title in classes]
+        assert dests <= {a.dest for g in groups for a in g._group_actions}, name
+    checkpoint = next(a for a in commands["online"]._actions if a.dest == "checkpoint")
+    assert checkpoint.required
 
 
 def test_the_voxel_flag_is_spelled_alike_everywhere(commands):
