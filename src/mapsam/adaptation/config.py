@@ -24,7 +24,7 @@ from mapsam.errors import InputError
 from mapsam.mapping.config import MapConfig
 from mapsam.refinement.config import RefineConfig, SamConfig
 from mapsam.segmentation.bn_domains import SOURCE
-from mapsam.segmentation.config import AugmentConfig, TrainConfig
+from mapsam.segmentation.config import AugmentConfig, LossKind, TrainConfig
 
 TrainingLabels = Literal["refined", "pseudo"]
 """Which of the pipeline's label folders a network adapts on."""
@@ -35,9 +35,12 @@ BNMode = Literal["domain", "adapt", "frozen"]
 TrainedParams = Literal["all", "bn", "bn-head"]
 
 
-def _adapt_train() -> TrainConfig:
-    """The thesis code's fine-tuning: Adam 1e-5, batch 4, 10 epochs, no schedule, no decay."""
-    return TrainConfig(epochs=10, batch_size=4, lr=1e-5, weight_decay=0.0, poly_power=0.0)
+def _adapt_train(loss: LossKind | None = None) -> TrainConfig:
+    """The thesis code's fine-tuning: Adam 1e-5, batch 4, 10 epochs, no schedule, no decay;
+    the loss is the recipe's unless given."""
+    return TrainConfig(
+        epochs=10, batch_size=4, lr=1e-5, weight_decay=0.0, poly_power=0.0, loss=loss
+    )
 
 
 @dataclass
@@ -73,33 +76,35 @@ class Recipe:
     merge: float
     mix: float
     crop: float
+    loss: LossKind
     summary: str
 
 
 RECIPES: dict[str, Recipe] = {
     "bn-domain": Recipe(
-        "independent", "domain", "bn", 1.0, 0.0, 0.5,
+        "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
         "each scene from the source model, only batch norm's scale and shift trained and kept "
-        "per domain, half crops: +5.4 mean gain, nothing lost on the source (the measured best)",
+        "per domain, half crops, unweighted loss: the measured best (+4.2 mean gain on three "
+        "unseen scenes, nothing lost on the source)",
     ),
     "head-domain": Recipe(
-        "independent", "domain", "bn-head", 1.0, 0.0, 0.5,
+        "independent", "domain", "bn-head", 1.0, 0.0, 0.5, "plain",
         "as bn-domain, and the decoder head trained and kept per domain too (takes in more of "
-        "the labels, their mistakes too: measured below bn-domain, +0.5 against +3.2)",
+        "the labels, their mistakes too: measured below bn-domain)",
     ),
     "thesis": Recipe(
-        "independent", "domain", "all", 0.5, 0.0, 0.5,
+        "independent", "domain", "all", 0.5, 0.0, 0.5, "balanced",
         "the thesis code's protocol: each scene from the source model, every weight trained, "
         "kept half-way to the source (WiSE-FT), batch norm per domain",
     ),
     "sequential-replay": Recipe(
-        "sequential", "domain", "all", 1.0, 1.0, 0.5,
+        "sequential", "domain", "all", 1.0, 1.0, 0.5, "balanced",
         "scene after scene from the weights adapted so far, every weight trained, earlier "
         "scenes and source frames replayed 1:1, batch norm per domain",
     ),
 }  # fmt: skip
 DEFAULT_RECIPE = "bn-domain"
-RECIPE_FIELDS = ("mode", "bn", "train_params", "merge", "mix", "crop")
+RECIPE_FIELDS = ("mode", "bn", "train_params", "merge", "mix", "crop", "loss")
 """The settings a recipe sets; a flag given for one of them overrides the recipe's."""
 
 
@@ -174,6 +179,7 @@ class AdaptConfig:
         values = {
             "mode": self.mode, "bn": self.bn, "train_params": self.train_params,
             "merge": self.merge, "mix": self.replay.mix, "crop": self.augment.crop,
+            "loss": self.train.loss,
         }  # fmt: skip
         return {k: v for k, v in values.items() if v is not None}
 
@@ -228,6 +234,7 @@ class AdaptConfig:
             merge=value["merge"],
             replay=replay,
             augment=dataclasses.replace(self.augment, crop=value["crop"]),
+            train=dataclasses.replace(self.train, loss=value["loss"]),
         )
 
 
@@ -262,7 +269,7 @@ class OnlineConfig:
         "the domain a bag's stream adapts and model.pt stores its set under (a scene folder's "
         "is its own: the domain of its mapsam.json, else its folder name)",
     )
-    train: TrainConfig = field(default_factory=_adapt_train)
+    train: TrainConfig = field(default_factory=lambda: _adapt_train("balanced"))
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def validate(self) -> OnlineConfig:

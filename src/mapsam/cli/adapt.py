@@ -61,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     executor = from_args(ExecutorConfig, args).validate()
     print(f"recipe {cfg.recipe}: --mode {cfg.mode} --bn {cfg.bn} --train-params "
           f"{cfg.train_params} --merge {cfg.merge:g} --mix {cfg.replay.mix:g} --crop "
-          f"{cfg.augment.crop:g} --rounds {cfg.rounds}", flush=True)  # fmt: skip
+          f"{cfg.augment.crop:g} --loss {cfg.train.loss} --rounds {cfg.rounds}",
+          flush=True)  # fmt: skip
 
     def report(step: dict) -> None:
         before = step["before"]

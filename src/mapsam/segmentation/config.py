@@ -112,6 +112,10 @@ class AugmentConfig:
     )
 
 
+LossKind = Literal["balanced", "plain"]
+"""Cross entropy weighted by class share, or unweighted."""
+
+
 @dataclass
 class TrainConfig:
     """How the network is optimised."""
@@ -123,7 +127,7 @@ class TrainConfig:
     weight_decay: float = option(1e-4, "weight decay")
     poly_power: float = option(0.9, "poly schedule: lr * (1 - step / steps) ** power")
     warmup_steps: int = option(0, "steps of linear learning-rate warm-up before the poly decay")
-    loss: Literal["balanced", "plain"] = option(
+    loss: LossKind = option(
         "balanced", "cross entropy weighted by 1 / ln(1.02 + class share), or unweighted"
     )
     freeze_bn: bool = option(
