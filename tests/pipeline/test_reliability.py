@@ -28,7 +28,7 @@ from mapsam.mapping import SemanticMap
 from mapsam.output_folder import LOCK_FILE, MARKER_FILE, FolderLock, claim, owned_folder
 from mapsam.pipeline.config import RunConfig
 
-SRC = str(Path(__file__).resolve().parents[1] / "src")
+SRC = str(Path(__file__).resolve().parents[2] / "src")
 
 
 @pytest.fixture
