@@ -23,3 +23,10 @@ def test_quiet_loops_print_nothing_and_none_silences_all(monkeypatch, capsys):
     monkeypatch.setenv("MAPSAM_PROGRESS_SECONDS", "0")
     assert list(progress(range(3), "render")) == [0, 1, 2]
     assert capsys.readouterr().err == ""
+
+
+def test_plain_lines_name_their_unit_in_the_plural(monkeypatch, capsys):
+    monkeypatch.setenv("MAPSAM_PROGRESS", "0")
+    monkeypatch.setenv("MAPSAM_PROGRESS_SECONDS", "0")
+    list(progress(range(2), "segment", unit="batch"))
+    assert "segment: 1/2 batches (50%)" in capsys.readouterr().err

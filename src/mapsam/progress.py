@@ -55,6 +55,11 @@ def line_seconds() -> float:
     return seconds if seconds >= 0 else LINE_SECONDS
 
 
+def plural(unit: str) -> str:
+    """English plural of a progress unit ("frame" -> "frames", "batch" -> "batches")."""
+    return unit + ("es" if unit.endswith(("s", "sh", "ch", "x")) else "s")
+
+
 def plain_lines(
     items: Iterable[T],
     desc: str,
@@ -70,12 +75,14 @@ def plain_lines(
     start = last = time.monotonic()
     done, printed_at = 0, None
 
+    units = plural(unit)
+
     def line() -> str:
         elapsed = time.monotonic() - start
         count = (
-            f"{done}/{total} {unit}s ({100 * done / total:.0f}%)" if total else f"{done} {unit}s"
+            f"{done}/{total} {units} ({100 * done / total:.0f}%)" if total else f"{done} {units}"
         )
-        rate = f", {done / elapsed:.2f} {unit}s/s" if elapsed > 0 else ""
+        rate = f", {done / elapsed:.2f} {units}/s" if elapsed > 0 else ""
         extra = status() if status is not None else ""
         return f"{desc}: {count}, {elapsed:.0f} s{rate}" + (f", {extra}" if extra else "")
 
