@@ -105,6 +105,7 @@ def config(labels_run: Path, **replay) -> AdaptConfig:
         scene=SceneConfig(size=SIZE),
         train=TrainConfig(epochs=2, batch_size=4, lr=1e-3, device="cpu"),
         replay=ReplayConfig(replay=4, source_fraction=0.5, **replay),
+        rounds=1,
     )
 
 
@@ -214,7 +215,7 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     args = [
         "adapt", *map(str, scenes), "--checkpoint", str(ckpt), "--out", str(tmp_path / "run"),
         "--labels-from", str(labels_run), "--size", "64x48", "--epochs", "1", "--batch-size", "4",
-        "--device", "cpu", "--replay", "4",
+        "--device", "cpu", "--replay", "4", "--rounds", "1",
         "--source-scenes", str(source), "--source-val", str(source),
     ]  # fmt: skip
     assert main(args) == 0
@@ -565,7 +566,7 @@ def test_recipes_set_their_settings_together_and_given_flags_override():
     assert default.recipe == "bn-domain"
     assert (default.mode, default.bn, default.train_params) == ("independent", "domain", "bn")
     assert (default.merge, default.replay.mix, default.augment.crop) == (1.0, 0.0, 0.5)
-    assert default.train.loss == "plain"
+    assert (default.train.loss, default.rounds) == ("plain", 2)
     thesis = AdaptConfig(recipe="thesis").resolved()
     assert (thesis.train_params, thesis.merge, thesis.train.loss) == ("all", 0.5, "balanced")
     for name, recipe in RECIPES.items():  # every recipe runs as it is: none refuses itself

@@ -183,6 +183,7 @@ def test_independent_adaptation_labels_on_ray_as_here(ray_instance, inputs, tmp_
         scene=SceneConfig(size=SIZE),
         train=TrainConfig(epochs=1, batch_size=2, device="cpu"),
         replay=ReplayConfig(replay=0, source_fraction=0),
+        rounds=1,
     )
     runs = {
         name: adapt_sequence(scenes, ckpt, tmp_path / name, cfg, [], [], executor=executor)

@@ -155,10 +155,12 @@ class AdaptConfig:
         "the recipe's",
     )
     rounds: int = option(
-        1,
+        2,
         "relabelling rounds per scene: after a scene adapts, the pipeline labels it again "
         "with the adapted network and the scene adapts again from its start on the new labels "
-        "(needs labelling here: no --labels-from beyond the first round's)",
+        "(the labelling runs here with the --labels-from run's settings; measured: a second "
+        "round adds +1.5 to the mean gain, for ~6 min of labelling per 300-frame scene on 2 "
+        "cores; 1 = adapt once on the first labels)",
     )
     labels: TrainingLabels = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
