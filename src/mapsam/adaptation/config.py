@@ -84,8 +84,8 @@ RECIPES: dict[str, Recipe] = {
     "bn-domain": Recipe(
         "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
         "each scene from the source model, only batch norm's scale and shift trained and kept "
-        "per domain, half crops, unweighted loss: the measured best (+4.2 mean gain on three "
-        "unseen scenes, nothing lost on the source)",
+        "per domain, half crops, unweighted loss: the measured best (+4.2 mean gain in one "
+        "round on three unseen scenes, nothing lost on the source)",
     ),
     "head-domain": Recipe(
         "independent", "domain", "bn-head", 1.0, 0.0, 0.5, "plain",
