@@ -157,7 +157,8 @@ def test_a_killed_worker_is_retried_and_resumes(ray_instance, inputs, tmp_path, 
     scenes, ckpt, local = inputs
     marker = tmp_path / "killed"
     monkeypatch.setattr(
-        "mapsam.pipeline.run.RunJob", lambda root, cfg: KilledOnce(root, cfg, marker)
+        "mapsam.pipeline.run.RunJob",
+        lambda root, cfg, voxels: KilledOnce(root, cfg, voxels, marker=marker),
     )
     result = run_pipeline(scenes[:1], tmp_path / "run", config(ckpt), RAY)
     assert marker.exists(), "the first attempt ran and was killed"

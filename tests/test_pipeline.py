@@ -184,6 +184,21 @@ def test_labels_from_an_earlier_segment_replace_the_network(
         run_pipeline([scene], tmp_path / "run", cfg)
 
 
+def test_voxel_auto_records_the_size_it_chose_and_names_folders_by_it(
+    tiny_inputs, tmp_path, capsys
+):
+    """The 80x60 room spans under a pixel at 5 cm: auto keeps 5 cm, recorded with how."""
+    scene, ckpt = tiny_inputs
+    cfg = config(ckpt)
+    cfg.map.voxel_size = "auto"
+    metrics = run_pipeline([scene], tmp_path / "run", cfg)["scenes"][scene.name]
+    assert "notice: target-A_0000: --voxel auto chose 0.05 m" in capsys.readouterr().err
+    assert metrics["voxel_size"] == 0.05 and metrics["dirs"]["pseudo"].endswith("pseudo_5cm")
+    assert metrics["voxel_choice"]["rule"] == "auto"
+    assert metrics["voxel_choice"]["voxel_size"] == 0.05
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["map"]["voxel_size"] == "auto"
+
+
 # -- what a hostile user does to run folders and scenes -------------------------------------------
 
 

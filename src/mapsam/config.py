@@ -51,7 +51,25 @@ def _parser_for(tp: Any) -> Any:
         return parse_size
     if typing.get_origin(tp) is typing.Literal:
         return type(typing.get_args(tp)[0])
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        words = [a for a in typing.get_args(tp) if typing.get_origin(a) is typing.Literal]
+        rest = [a for a in typing.get_args(tp) if a not in words]
+        if words and len(rest) == 1:
+            return _or_words(_parser_for(rest[0]), [w for a in words for w in typing.get_args(a)])
     return tp
+
+
+def _or_words(parse: Any, words: list[str]) -> Any:
+    """``parse``, but each of ``words`` passes as itself: a number or a word such as 'auto'
+    (a field typed ``float | Literal["auto"]``)."""
+
+    def parse_or_word(text: str) -> Any:
+        word = text.strip().lower()
+        return word if word in words else parse(text)
+
+    # argparse's error message: "invalid float or 'auto' value: 'x'"
+    parse_or_word.__name__ = " or ".join([getattr(parse, "__name__", "value"), *map(repr, words)])
+    return parse_or_word
 
 
 def _or_none(parse: Any) -> Any:

@@ -12,6 +12,10 @@ from mapsam.cli.common import add_every_argument, add_scene_arguments, print_jso
 HELP = "summarise a ScanNet-layout scene (frames, poses, sizes, depth statistics, GT)"
 
 
+SHOWN_APART = ("gt_class_pixels", "depth", "depth_scale", "depth_warning", "suggested_voxel")
+"""Summary keys printed on lines of their own, after the plain ones."""
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("info", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
@@ -33,6 +37,7 @@ def scene_summary(scene, every: int = 1) -> dict:
         scene_depth_scale,
     )
     from mapsam.data.selection import select_frames
+    from mapsam.data.voxel_choice import VOXEL_SIZES, scene_voxel_choice
     from mapsam.progress import progress
 
     sel = select_frames(scene, every=every)
@@ -40,6 +45,7 @@ def scene_summary(scene, every: int = 1) -> dict:
     for i in progress(sel.valid, "GT histogram"):
         hist += np.bincount(scene.read_gt(i).ravel(), minlength=len(hist))
     depth = depth_statistics(scene, sel.frames or scene.frame_ids)
+    voxel = scene_voxel_choice(scene, stats=depth)
     measured = measure_scene_depth_scale(scene, sel.frames)
     scale = scene_depth_scale(scene)
     return {
@@ -59,6 +65,10 @@ def scene_summary(scene, every: int = 1) -> dict:
         "depth": depth,
         "depth_scale": {"read_with": scale, "measured": measured},
         "depth_warning": depth_warning(depth, scale, measured),
+        "suggested_voxel": {
+            **voxel.to_dict(),
+            "footprints_px": {f"{s:g}": voxel.footprint_of(s) for s in VOXEL_SIZES},
+        },
         "gt_class_pixels": {nyu40.NAMES[c]: int(hist[c]) for c in np.flatnonzero(hist[1:]) + 1},
     }
 
@@ -79,6 +89,17 @@ def scale_line(depth_scale: dict) -> str:
     )
 
 
+def voxel_line(suggested: dict) -> str:
+    """What ``--voxel auto`` would choose, and what each size spans, in one line."""
+    from mapsam.data.voxel_choice import describe_choice
+
+    line = f"{describe_choice(suggested)}, as --voxel auto chooses"
+    spans = {size: px for size, px in suggested["footprints_px"].items() if px is not None}
+    if spans:
+        line += f"; {'/'.join(spans)} m span {'/'.join(f'{px:.1f}' for px in spans.values())} px"
+    return line
+
+
 def run(args: argparse.Namespace) -> int:
     from mapsam.data.scannet import Scene
     from mapsam.data.selection import require_frames, select_frames
@@ -95,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     width = max(len(k) for k in summary)
     for key, value in summary.items():
-        if key not in ("gt_class_pixels", "depth", "depth_scale", "depth_warning"):
+        if key not in SHOWN_APART:
             print(f"{key:<{width}}  {value}")
     d = summary["depth"]
     print(f"{'depth':<{width}}  {100 * d['valid_share']:.1f}% valid", end="")
@@ -107,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         )
     print()
     print(f"{'depth_scale':<{width}}  {scale_line(summary['depth_scale'])}")
+    print(f"{'suggested_voxel':<{width}}  {voxel_line(summary['suggested_voxel'])}")
     if summary["depth_warning"]:
         print(f"warning: {summary['depth_warning']}", file=sys.stderr)
     if not summary["gt_class_pixels"]:

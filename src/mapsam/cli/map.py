@@ -4,7 +4,9 @@ The integrate stage of ``mapsam run`` on its own. Writes MAP (the map, .npz), MA
 (labelled mesh, unless --no-mesh) and MAP's .json (the run record: settings, counts, timing,
 memory). Labels come from the scene's GT (checks), from a label folder of ``<frame_id>.png``
 NYU40 label images with optional ``confidence/<frame_id>.png`` (as ``mapsam segment`` writes
-them), or not at all (geometry only). Flags and defaults are MapConfig's.
+them), or not at all (geometry only). Flags and defaults are MapConfig's; ``--voxel auto``
+fits the voxel to the scene's view (:mod:`mapsam.data.voxel_choice`): the record holds the
+size chosen and, under ``voxel_choice``, how.
 """
 
 from __future__ import annotations
@@ -53,14 +55,16 @@ def label_source(text: str, scene):
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
     import sys
     import time
 
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args, to_dict
-    from mapsam.data.depth_check import check_scene_depth
+    from mapsam.data.depth_check import check_scene_depth, depth_statistics
     from mapsam.data.fingerprint import scene_id
     from mapsam.data.selection import require_frames, select_frames
+    from mapsam.data.voxel_choice import AUTO, resolve_voxel, scene_voxel_choice
     from mapsam.device import pick_device
     from mapsam.io import remove_stale_temporaries, write_json
     from mapsam.mapping import MapConfig, SemanticMap
@@ -76,15 +80,20 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()  # end to end: reading the scene, integrating, saving, the mesh
     out = check_map_target(Path(args.out), mesh=not args.no_mesh)
     old_mesh = recorded_mesh(out)  # the mesh of the map this one replaces
-    cfg = from_args(MapConfig, args).validate()
+    cfg = from_args(MapConfig, args).validate(auto=True)
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
-    smap = SemanticMap(cfg, pick_device(args.device), threads=args.map_threads)
     sel = require_frames(scene, select_frames(scene, every=args.every, read_gt=False))
     scene.check_files(sel.frames)
-    warning = check_scene_depth(scene, sel.frames)
+    stats = depth_statistics(scene, sel.frames)
+    warning = check_scene_depth(scene, sel.frames, stats=stats)
     if warning:
         print(f"warning: {scene.root}: {warning}", file=sys.stderr)
+    choice = scene_voxel_choice(scene, sel.frames, stats)
+    auto = cfg.voxel_size == AUTO
+    voxel, voxel_warning = resolve_voxel(str(scene.root), cfg.voxel_size, choice)
+    cfg = dataclasses.replace(cfg, voxel_size=voxel)
+    smap = SemanticMap(cfg, pick_device(args.device), threads=args.map_threads)
     remove_stale_temporaries(out.parent, recursive=False)
     seconds = stages.integrate(scene, sel.frames, labels, smap)["seconds"]
     smap.counters["skipped_pose"] += len(sel.skipped_pose)
@@ -112,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
         "scene_id": smap.scene_id,
         "frames": frames,
         "depth_warning": warning,
+        "voxel_choice": choice.to_dict() if auto else None,
+        "voxel_warning": voxel_warning,
         "counters": dict(smap.counters),
         "seconds": seconds,
         "frames_per_second": frames / seconds if seconds else None,

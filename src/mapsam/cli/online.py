@@ -79,6 +79,7 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
 
     run_cfg = from_args(OnlineRunConfig, args)
     cfg = run_cfg.online.validate()
+    run_cfg.map.validate()  # before any work: a stream has no scene to choose --voxel auto from
     source = open_source(args.source, args)
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)

@@ -151,11 +151,15 @@ def measure_scene_depth_scale(scene: Scene, frame_ids: list[int] | None = None) 
 
 
 def check_scene_depth(
-    scene: Scene, frame_ids: list[int] | None = None, measure: bool = False
+    scene: Scene,
+    frame_ids: list[int] | None = None,
+    measure: bool = False,
+    stats: dict[str, Any] | None = None,
 ) -> str | None:
     """The depth warning of a scene, or None when its depth looks right. The views' scale is
-    measured for an implausible median, and always with ``measure`` (a second or so)."""
-    stats = depth_statistics(scene, frame_ids)
+    measured for an implausible median, and always with ``measure`` (a second or so).
+    ``stats``: :func:`depth_statistics` of ``frame_ids`` when the caller read them already."""
+    stats = depth_statistics(scene, frame_ids) if stats is None else stats
     scale = scene_depth_scale(scene)
     low, high = PLAUSIBLE_MEDIAN_M
     if measure or not low <= stats.get("median_m", low) <= high:

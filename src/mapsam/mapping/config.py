@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
 
 from mapsam import labels as nyu40
 from mapsam.config import option
+from mapsam.data.voxel_choice import AUTO, TARGET_PX, VOXEL_SIZES
 from mapsam.errors import InputError
 
 
@@ -15,8 +17,12 @@ from mapsam.errors import InputError
 class MapConfig:
     """What a map stores and how a frame updates it; saved inside every map file."""
 
-    voxel_size: float = option(
-        0.05, "voxel edge length in metres (thesis: 0.03 or 0.05)", aliases=("--voxel",)
+    voxel_size: float | Literal["auto"] = option(
+        0.05,
+        "voxel edge length in metres (thesis: 0.03 or 0.05), or 'auto': chosen per scene "
+        f"(run, map) as the coarsest of {', '.join(f'{s:g}' for s in VOXEL_SIZES)} spanning "
+        f"at most {TARGET_PX:g} px at its median depth",
+        aliases=("--voxel",),
     )
     block_resolution: int = option(8, "voxels per block edge (a power of two)")
     truncation_voxels: float = option(4.0, "TSDF truncation distance in voxels (Voxblox: 4)")
@@ -54,8 +60,22 @@ class MapConfig:
     def num_classes(self) -> int:
         return nyu40.NUM_CLASSES if self.semantics else 0
 
-    def validate(self) -> MapConfig:
-        """Raise InputError for settings the map cannot work with; return self."""
+    def validate(self, auto: bool = False) -> MapConfig:
+        """Raise InputError for settings the map cannot work with; return self. ``auto``: a
+        voxel_size of 'auto' passes (a command that chooses it per scene), checked at the
+        coarsest size it can choose."""
+        if self.voxel_size == AUTO:
+            if not auto:
+                raise InputError(
+                    "map config: voxel_size 'auto' is chosen per scene by mapsam run and "
+                    "mapsam map; give this command a size in metres"
+                )
+            dataclasses.replace(self, voxel_size=max(VOXEL_SIZES)).validate()
+            return self
+        if isinstance(self.voxel_size, bool) or not isinstance(self.voxel_size, int | float):
+            raise InputError(
+                f"map config: voxel_size must be metres or 'auto', got {self.voxel_size!r}"
+            )
         r = self.block_resolution
         depth_range = self.max_depth - self.min_depth
         checks = [

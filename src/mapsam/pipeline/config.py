@@ -47,7 +47,7 @@ class RunConfig:
         touches its folder, so that a refused run changes nothing."""
         self.frames.validate()
         self.network.validate()
-        self.map.validate()
+        self.map.validate(auto=True)  # chosen per scene (run_pipeline, run_scene)
         self.sam.validate()
         check_seed(self.seed)
         return self

@@ -160,7 +160,7 @@ def run_experiment(
         dataclasses.replace(base.map, voxel_size=cell.voxel).validate()
         if cell.strategy not in ("calc", "grid"):
             raise InputError(f"strategies: {cell.strategy!r} is not 'calc' or 'grid'")
-    job = ExperimentJob(run_root, base, plan)
+    job = ExperimentJob(run_root, base, plan=plan)
     result: dict[str, Any] = {
         "scene_dirs": {s.name: str(s.root) for s in scenes},
         "config": to_dict(base),

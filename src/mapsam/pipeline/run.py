@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import statistics
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ from mapsam.config import to_dict
 from mapsam.data.fingerprint import HASH_CACHE, SceneFingerprint, scene_id
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import require_frames, select_frames
+from mapsam.data.voxel_choice import AUTO, VoxelChoice, resolve_voxel, scene_voxel_choice
 from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
 from mapsam.evaluation import UNKNOWN_RULES
@@ -76,11 +78,32 @@ def sam_input_size(cfg: RunConfig, scene: Scene) -> tuple[int, int]:
     return tuple(cfg.refine.sam_size) if cfg.refine.sam_size else scene.working_size
 
 
-def check_stage_folders(run_root: Path, scenes: list[Scene], cfg: RunConfig) -> None:
+def scene_voxels(scenes: list[Scene], cfg: RunConfig) -> dict[str, VoxelChoice]:
+    """Each scene's voxel choice by scene name, made once before any map: printed where
+    ``--voxel auto`` takes it, a warning printed where the voxel set is too coarse for the view."""
+    choices = {}
+    for scene in scenes:
+        frames = select_frames(scene, read_gt=False).frames
+        choices[scene.name] = scene_voxel_choice(scene, frames)
+        resolve_voxel(scene.name, cfg.map.voxel_size, choices[scene.name])
+    return choices
+
+
+def scene_config(cfg: RunConfig, choice: VoxelChoice) -> RunConfig:
+    """``cfg`` with ``choice``'s voxel size where it asks for 'auto' (else ``cfg`` itself)."""
+    if cfg.map.voxel_size != AUTO:
+        return cfg
+    return dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, voxel_size=choice.voxel_size))
+
+
+def check_stage_folders(
+    run_root: Path, scenes: list[Scene], cfg: RunConfig, voxels: dict[str, VoxelChoice]
+) -> None:
     """Refuse, before the run folder is touched, a stage folder of this run that holds files
     mapsam did not write (see :func:`~mapsam.pipeline.stage_dir.check_stage_folder`)."""
-    voxel, rc = cfg.map.voxel_size, cfg.refine
+    rc = cfg.refine
     for scene in scenes:
+        voxel = scene_config(cfg, voxels[scene.name]).map.voxel_size
         out = SceneRun(run_root, scene.name)
         folders = [out.map(voxel), out.pseudo(voxel)]
         folders.append(out.refined(voxel, rc, sam_input_size(cfg, scene), rc.options()))
@@ -97,12 +120,14 @@ def run_scene(
     models: Models,
     cache=None,
     notices: bool = True,
+    voxel_choice: VoxelChoice | None = None,
 ) -> dict[str, Any]:
     """All stages on one scene; returns (and writes) its metrics and timings.
 
     ``cache`` (an EmbeddingCache) lets several configurations of one scene share SAM's image
     embeddings; by default each call keeps its own. ``notices=False`` keeps quiet what an
-    earlier call on the scene said already (an experiment's later cells).
+    earlier call on the scene said already (an experiment's later cells). ``voxel_choice``: the
+    scene's choice for ``--voxel auto`` when made already (:func:`scene_voxels`).
     """
     from mapsam.refinement import EmbeddingCache
 
@@ -110,6 +135,10 @@ def run_scene(
     scene = Scene(scene_dir, size=fc.size, label_map=fc.label_map)
     out = SceneRun(run_root, scene.name)
     sel = require_frames(scene, select_frames(scene))
+    auto = cfg.map.voxel_size == AUTO
+    if auto:
+        voxel_choice = voxel_choice or scene_voxel_choice(scene, sel.frames)
+        cfg = scene_config(cfg, voxel_choice)
     fingerprint = SceneFingerprint.of(scene, out.root / HASH_CACHE)
     write_json(out.selection, sel.to_dict())
     render_ids = sel.frames[:: fc.every]
@@ -222,6 +251,7 @@ def run_scene(
             "evaluated": len(eval_ids),
         },
         "voxel_size": voxel,
+        "voxel_choice": voxel_choice.to_dict() if auto else None,
         "strategy": rc.strategy,
         "options": preset_string(options),
         "sam_size": format_size(sam_size),
@@ -302,6 +332,8 @@ class RunJob:
 
     run_root: Path
     cfg: RunConfig
+    voxels: dict[str, VoxelChoice] = field(default_factory=dict)
+    """Each scene's voxel choice by name (:func:`scene_voxels`), made before the run."""
 
     def models_key(self) -> str:
         net = self.cfg.network
@@ -312,7 +344,9 @@ class RunJob:
         return Models.load(self.cfg)
 
     def run(self, scene_dir: Path, models: Models) -> dict[str, Any]:
-        return run_scene(Path(scene_dir), self.run_root, self.cfg, models)
+        scene_dir = Path(scene_dir)
+        choice = self.voxels.get(scene_dir.name)
+        return run_scene(scene_dir, self.run_root, self.cfg, models, voxel_choice=choice)
 
 
 def load_models(job: Any, executor: ExecutorConfig) -> Any:
@@ -340,8 +374,9 @@ def run_pipeline(
     cfg.validate()
     run_root = Path(run_root)
     scenes = check_scenes([Path(d) for d in scene_dirs], cfg)
-    check_stage_folders(run_root, scenes, cfg)
-    job = RunJob(run_root, cfg)
+    voxels = scene_voxels(scenes, cfg)
+    check_stage_folders(run_root, scenes, cfg, voxels)
+    job = RunJob(run_root, cfg, voxels)
     with owned_folder(run_root, RUN_KIND, legacy_record=CONFIG_FILE if adopt else None):
         models = load_models(job, executor)
         start_record(run_root, {"scenes": [str(d) for d in scene_dirs], **to_dict(cfg)})
