@@ -108,6 +108,8 @@ RECIPE_FIELDS = ("mode", "bn", "train_params", "merge", "mix", "crop", "loss")
 """The settings a recipe sets; a flag given for one of them overrides the recipe's."""
 
 
+BN_LR, HEAD_LR = 1e-3, 1e-4
+"""Adam rates of the per-domain parameters, shared by `adapt` and `online`."""
 BN_LR_HELP = (
     "learning rate of batch norm's scale and shift when only per-domain parameters train "
     "(TENT's Adam 1e-3; the whole network's 1e-5 barely moves so few weights)"
@@ -146,8 +148,8 @@ class AdaptConfig:
         "(both need --bn domain and no replay, so nothing the source domain uses changes); "
         "default: the recipe's",
     )
-    bn_lr: float = option(1e-3, BN_LR_HELP)
-    head_lr: float = option(1e-4, HEAD_LR_HELP)
+    bn_lr: float = option(BN_LR, BN_LR_HELP)
+    head_lr: float = option(HEAD_LR, HEAD_LR_HELP)
     merge: float | None = option(
         None,
         "share of the way from a scene's starting weights to its trained ones that the adapted "
@@ -264,8 +266,8 @@ class OnlineConfig:
         "kept as the stream's domain's own set beside the source's (the live model's own "
         "weights stay the source's; as `mapsam adapt`'s default recipe)",
     )
-    bn_lr: float = option(1e-3, BN_LR_HELP)
-    head_lr: float = option(1e-4, HEAD_LR_HELP)
+    bn_lr: float = option(BN_LR, BN_LR_HELP)
+    head_lr: float = option(HEAD_LR, HEAD_LR_HELP)
     domain: str = option(
         "online",
         "the domain a bag's stream adapts and model.pt stores its set under (a scene folder's "
