@@ -17,7 +17,7 @@ for domain in target-A target-B; do
 done
 "$MAPSAM" info "$OUT/data/target-A_0000"
 "$MAPSAM" run "$OUT"/data/target-A_0000 "$OUT"/data/target-B_0000 --checkpoint "$CKPT" \
-    --voxel 0.05 --strategy calc --preset erd+nWm+Ns --every 3 --out "$OUT/run"
+    --strategy calc --preset erd+nWm+Ns --every 3 --out "$OUT/run"
 "$MAPSAM" adapt "$OUT"/data/target-A_0000 "$OUT"/data/target-B_0000 --checkpoint "$CKPT" \
     --labels-from "$OUT/run" --out "$OUT/adapt"
 "$MAPSAM" report "$OUT/run" --adapt "$OUT/adapt"

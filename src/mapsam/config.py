@@ -97,11 +97,14 @@ def _walk(cfg: Any) -> typing.Iterator[tuple[dataclasses.Field, Any, Any]]:
             yield f, tp, getattr(cfg, f.name)
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
-    """Add a ``--flag`` for every (nested) field of ``cls`` except those in ``skip``."""
+def add_arguments(
+    parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (), base: Any = None
+) -> None:
+    """Add a ``--flag`` for every (nested) field of ``cls`` except those in ``skip``; defaults
+    are ``base``'s (an instance of ``cls``), else ``cls()``'s."""
     group = parser.add_argument_group(cls.__name__)
     seen = set(skip)
-    for f, tp, default in _walk(cls()):
+    for f, tp, default in _walk(base if base is not None else cls()):
         if f.name in seen:
             continue
         seen.add(f.name)

@@ -11,6 +11,7 @@ import pytest
 from mapsam.cli import COMMANDS, build_parser, main
 from mapsam.cli.bench import BENCHES
 from mapsam.config import _walk
+from mapsam.mapping.config import scene_map_config
 
 
 def subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -56,6 +57,8 @@ OTHER_MEANING = {
     ("import-bag", "size"),  # 'native' by default: a written scene, not a working size
 }
 """Hand-written flags that share a config field's name but not its meaning."""
+BASES = {("map", "MapConfig"): scene_map_config()}
+"""Commands whose config group takes its defaults from an instance rather than the class."""
 
 
 def check_config_groups(name: str, parser: argparse.ArgumentParser, classes: dict) -> set[str]:
@@ -66,7 +69,8 @@ def check_config_groups(name: str, parser: argparse.ArgumentParser, classes: dic
         cls = classes.get(group.title)
         if cls is None:
             continue
-        expected = {f.name: default for f, _, default in _walk(cls())}
+        base = BASES.get((name, group.title)) or cls()
+        expected = {f.name: default for f, _, default in _walk(base)}
         for action in group._group_actions:
             in_groups.add(action.dest)
             assert action.default == expected[action.dest], (name, action.dest)

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from conftest import room_frames
-from mapsam.cli import main
+from mapsam.cli import build_parser, main
 from mapsam.config import add_arguments, from_args
 from mapsam.data import Frame, Scene, SceneWriter
 from mapsam.data.voxel_choice import TARGET_PX, choose_voxel_size, scene_voxel_choice
 from mapsam.errors import InputError
 from mapsam.mapping import MapConfig, SemanticMap
+from mapsam.mapping.config import scene_map_config
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.run import scene_voxels
 
@@ -66,11 +67,10 @@ def test_info_reports_the_suggested_voxel(scenes, capsys):
     assert "suggested_voxel    0.01 m (7.0 px at the median depth 0.37 m" in capsys.readouterr().out
 
 
-def test_map_voxel_auto_records_the_size_it_chose(scenes, tmp_path, monkeypatch, capsys):
+def test_map_voxel_auto_by_default_records_the_choice(scenes, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MAPSAM_PROGRESS", "0")
     out = tmp_path / "map.npz"
-    argv = ["map", str(scenes[1]), "--labels", "none", "--no-mesh", "--out", str(out)]
-    assert main([*argv, "--voxel", "auto"]) == 0
+    assert main(["map", str(scenes[1]), "--labels", "none", "--no-mesh", "--out", str(out)]) == 0
     assert "--voxel auto chose 0.01 m (7.0 px" in capsys.readouterr().err
     record = json.loads(out.with_suffix(".json").read_text())
     assert record["config"]["voxel_size"] == 0.01 and record["voxel_warning"] is None
@@ -102,18 +102,28 @@ def test_map_warns_when_the_voxel_is_too_coarse_for_the_view(
 
 def test_run_chooses_and_warns_once_per_scene_before_mapping(scenes, capsys):
     cfg = RunConfig()
+    cfg.map.voxel_size = 0.05
     choices = scene_voxels([Scene(s) for s in scenes], cfg)
     assert {name: c.voxel_size for name, c in choices.items()} == {"room": 0.05, "close": 0.01}
     err = capsys.readouterr().err
     assert "warning: close: a 0.05 m voxel spans 35 px" in err and "room" not in err
-    cfg.map.voxel_size = "auto"
-    scene_voxels([Scene(s) for s in scenes], cfg)
+    scene_voxels([Scene(s) for s in scenes], RunConfig())  # the default: auto
     err = capsys.readouterr().err
     assert "notice: close: --voxel auto chose 0.01 m" in err
     assert "notice: room: --voxel auto chose 0.05 m" in err and "warning" not in err
 
 
-def test_the_flag_takes_auto_and_the_default_stays():
+@pytest.mark.parametrize(("argv", "default"), [
+    (["run", "x", "--out", "o"], "auto"),
+    (["map", "x", "--out", "o"], "auto"),
+    (["online", "x", "--checkpoint", "c", "--out", "o"], 0.05),  # a stream has no scene to fit
+])  # fmt: skip
+def test_commands_that_map_whole_scenes_fit_the_voxel_by_default(argv, default):
+    assert build_parser(argv[0]).parse_args(argv).voxel_size == default
+
+
+def test_the_flag_takes_auto_and_the_map_itself_keeps_5cm():
+    assert RunConfig().map.voxel_size == scene_map_config().voxel_size == "auto"
     parser = argparse.ArgumentParser()
     add_arguments(parser, MapConfig)
     assert from_args(MapConfig, parser.parse_args([])).voxel_size == 0.05

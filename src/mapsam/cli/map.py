@@ -4,9 +4,9 @@ The integrate stage of ``mapsam run`` on its own. Writes MAP (the map, .npz), MA
 (labelled mesh, unless --no-mesh) and MAP's .json (the run record: settings, counts, timing,
 memory). Labels come from the scene's GT (checks), from a label folder of ``<frame_id>.png``
 NYU40 label images with optional ``confidence/<frame_id>.png`` (as ``mapsam segment`` writes
-them), or not at all (geometry only). Flags and defaults are MapConfig's; ``--voxel auto``
-fits the voxel to the scene's view (:mod:`mapsam.data.voxel_choice`): the record holds the
-size chosen and, under ``voxel_choice``, how.
+them), or not at all (geometry only). Flags are MapConfig's, with the voxel fitted to the
+scene's view by default (``--voxel auto``, :mod:`mapsam.data.voxel_choice`): the record holds
+the size chosen and, under ``voxel_choice``, how.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ HELP = "fuse a scene's depth and labels into a semantic TSDF map"
 
 def register(sub: argparse._SubParsersAction) -> None:
     from mapsam.config import add_arguments
-    from mapsam.mapping.config import MapConfig
+    from mapsam.mapping.config import MapConfig, scene_map_config
 
     p = sub.add_parser("map", help=HELP)
     p.add_argument("scene", help="scene folder (ScanNet layout)")
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-mesh", action="store_true", help="do not export the mesh")
     add_map_stage_arguments(p)
-    add_arguments(p, MapConfig)
+    add_arguments(p, MapConfig, base=scene_map_config())
     p.set_defaults(run=run)
 
 
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.device import pick_device
     from mapsam.io import remove_stale_temporaries, write_json
     from mapsam.mapping import MapConfig, SemanticMap
-    from mapsam.mapping.config import MapStageConfig
+    from mapsam.mapping.config import MapStageConfig, scene_map_config
     from mapsam.mapping.storage import (
         RECORD_KIND,
         check_map_target,
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     stage = from_args(MapStageConfig, args).validate()
     out = check_map_target(Path(args.out), mesh=not args.no_mesh)
     old_mesh = recorded_mesh(out)  # the mesh of the map this one replaces
-    cfg = from_args(MapConfig, args).validate(auto=True)
+    cfg = from_args(MapConfig, args, scene_map_config()).validate(auto=True)
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
     sel = require_frames(scene, select_frames(scene, every=stage.every, read_gt=False))

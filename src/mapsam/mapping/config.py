@@ -20,9 +20,9 @@ class MapConfig:
 
     voxel_size: float | Literal["auto"] = option(
         0.05,
-        "voxel edge length in metres (thesis: 0.03 or 0.05), or 'auto': chosen per scene "
-        f"(run, map) as the coarsest of {', '.join(f'{s:g}' for s in VOXEL_SIZES)} spanning "
-        f"at most {TARGET_PX:g} px at its median depth",
+        "voxel edge length in metres (thesis: 0.03 or 0.05), or 'auto' (run and map's "
+        f"default): chosen per scene as the coarsest of {', '.join(f'{s:g}' for s in VOXEL_SIZES)}"
+        f" spanning at most {TARGET_PX:g} px at its median depth",
         aliases=("--voxel",),
     )
     block_resolution: int = option(8, "voxels per block edge (a power of two)")
@@ -137,6 +137,13 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         check_sigma(self.smoothing_sigma)
+
+
+def scene_map_config() -> MapConfig:
+    """The map settings of the commands that map whole scenes (``run``, ``map``): the voxel
+    fitted to each scene's view, since one size does not suit a room at 3 m and a shelf at
+    0.5 m. A map built directly (``online``, the library) is given its size (5 cm unless told)."""
+    return MapConfig(voxel_size=AUTO)
 
 
 @dataclass

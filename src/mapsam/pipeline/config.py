@@ -8,7 +8,7 @@ from mapsam.config import check_seed, option
 from mapsam.data.scene_config import SceneConfig
 from mapsam.errors import InputError
 from mapsam.evaluation.config import EvalConfig
-from mapsam.mapping.config import MapConfig, RenderConfig
+from mapsam.mapping.config import MapConfig, RenderConfig, scene_map_config
 from mapsam.refinement.config import RefineConfig, SamConfig
 from mapsam.segmentation.config import NetworkConfig
 
@@ -34,7 +34,7 @@ class FramesConfig(SceneConfig):
 class RunConfig:
     frames: FramesConfig = field(default_factory=FramesConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
-    map: MapConfig = field(default_factory=MapConfig)
+    map: MapConfig = field(default_factory=scene_map_config)
     render: RenderConfig = field(default_factory=RenderConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     sam: SamConfig = field(default_factory=SamConfig)
