@@ -14,18 +14,21 @@ import torch
 from conftest import write_coloured_scene
 from mapsam.adaptation.config import AdaptConfig, ReplayConfig
 from mapsam.adaptation.layout import RECORD_FILE, checkpoint_path
+from mapsam.adaptation.record import score, score_teacher
 from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
 from mapsam.adaptation.sequence import adapt_sequence
 from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.fingerprint import scene_id
 from mapsam.data.label_folder import write_labels
+from mapsam.data.scannet import LABEL_DIR
 from mapsam.data.scene_config import SceneConfig
 from mapsam.errors import InputError
 from mapsam.io import write_json
 from mapsam.pipeline.layout import SceneRun
 from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 from mapsam.segmentation.config import TrainConfig
+from mapsam.segmentation.dataset import scene_frames
 from mapsam.segmentation.model import build_model
 
 SIZE = (64, 48)
@@ -121,6 +124,12 @@ def test_sequence_scores_before_after_and_forgetting(inputs, tmp_path):
     assert first["before"] == rec["baseline"]["scenes"]["target_0"]
     assert first["after"] != first["before"], "training changed the model"
     assert 0 < first["label_miou"] <= 100
+    # The refined labels are GT with a tenth of the pixels dropped: right wherever they speak.
+    taught = first["rounds"][0]
+    assert taught["label_miou_covered"] == pytest.approx(100)
+    assert 85 < taught["label_coverage"] < 95
+    assert taught["teacher_margin_covered"] == pytest.approx(100 - taught["network_miou_covered"])
+    assert first["teacher_margin_covered"] == taught["teacher_margin_covered"]
     assert set(rec["final"]["scenes"]) == {"target_0", "target_1"}
     assert rec["final"]["source_val"] is not None
     s = rec["summary"]
@@ -132,6 +141,25 @@ def test_sequence_scores_before_after_and_forgetting(inputs, tmp_path):
     assert saved["final"] == rec["final"]
     for k, d in enumerate(scenes):
         assert checkpoint_path(tmp_path / "run", k, Path(d).name).is_file()
+
+
+def test_teacher_scored_on_the_pixels_its_labels_cover(inputs):
+    scenes, _, labels_run, ckpt = inputs
+    model = load_checkpoint(ckpt).model
+    scene = Scene(scenes[0], size=SIZE)
+    gt = scene_frames(scene)  # GT as the labels: they cover every pixel and are right
+    full = score_teacher(model, gt, torch.device("cpu"))
+    assert full["label_miou"] == full["label_miou_covered"] == pytest.approx(100)
+    assert full["label_coverage"] == pytest.approx(100)
+    assert full["network_miou_covered"] == pytest.approx(score(model, gt, torch.device("cpu")))
+    pseudo = scene_frames(scene, label_dir=SceneRun(labels_run, scene.name).root / "pseudo")
+    holes = score_teacher(model, pseudo, torch.device("cpu"))
+    assert holes["label_miou"] < holes["label_miou_covered"] == pytest.approx(100)
+    assert 60 < holes["label_coverage"] < 80, "the pseudo-labels drop 30 % of the pixels"
+    unlabelled = write_coloured_scene(scenes[0].parent / "no_gt", frames=2, seed=3)
+    shutil.rmtree(unlabelled / LABEL_DIR)
+    blind = [dataclasses.replace(f, scene=Scene(unlabelled, size=SIZE)) for f in pseudo[:2]]
+    assert all(v is None for v in score_teacher(model, blind, torch.device("cpu")).values())
 
 
 def test_killed_sequence_resumes_to_the_same_weights(inputs, tmp_path):

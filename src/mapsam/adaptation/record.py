@@ -6,10 +6,12 @@ before adapting): a scene can only gain where its labels are better than the net
 
 from __future__ import annotations
 
+import itertools
 import statistics
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -33,16 +35,59 @@ def score(
         return 100 * evaluate(Labeler(model, device, batch_size=4), samples).miou
 
 
-def score_labels(samples: Sequence[LabelledFrame]) -> float | None:
-    """mIoU of the training labels themselves against GT (how good the teacher was)."""
-    cm = ConfusionMatrix()
-    scored = False
-    for s in samples:
-        truth = s.scene.read_gt(s.frame_id) if s.scene.has_gt else None
-        if truth is not None and truth.any():
-            cm.update(read_labels(s), truth)
-            scored = True
-    return 100 * cm.miou if scored else None
+def score_teacher(
+    model: nn.Module, samples: Sequence[LabelledFrame], device: torch.device
+) -> dict[str, float | None]:
+    """How good the training labels are, and how much better than the network they teach.
+
+    ``label_miou``: the labels against GT, unlabelled pixels counted as misses. That margin over
+    the network's validation score is a lower bound: it compares other frames and counts the
+    pixels the map never saw. So the labels are also scored on the pixels they cover
+    (``label_miou_covered``, ``label_coverage`` % of the GT pixels) beside the network (with its
+    own statistics, before training) on the same pixels of the same frames
+    (``network_miou_covered``); their difference is ``teacher_margin_covered``. All None
+    without GT."""
+    scored = [s for s in samples if s.scene.has_gt]
+    labels_all, labels_covered, network_covered = (ConfusionMatrix() for _ in range(3))
+    gt_pixels = covered_pixels = 0
+    labeler = Labeler(model, device, batch_size=4)
+    for _, run in itertools.groupby(scored, key=lambda s: s.scene):
+        frames = list(run)
+        for start in range(0, len(frames), labeler.batch_size):
+            batch = frames[start : start + labeler.batch_size]
+            truths = [s.scene.read_gt(s.frame_id) for s in batch]
+            if not any(t is not None and t.any() for t in truths):
+                continue
+            pred = labeler.predict(np.stack([s.scene.read_rgb(s.frame_id) for s in batch]),
+                                   batch[0].scene)  # fmt: skip
+            for s, truth, net in zip(batch, truths, pred.labels, strict=True):
+                if truth is None or not truth.any():
+                    continue
+                labels = read_labels(s)
+                seen = np.where(labels > 0, truth, 0)  # GT only where the labels say something
+                labels_all.update(labels, truth)
+                labels_covered.update(labels, seen)
+                network_covered.update(net, seen)
+                gt_pixels += int((truth > 0).sum())
+                covered_pixels += int((seen > 0).sum())
+    if not gt_pixels:
+        return dict.fromkeys(TEACHER_KEYS)
+    out = {"label_miou": 100 * labels_all.miou, "label_coverage": 100 * covered_pixels / gt_pixels}
+    if covered_pixels:
+        out["label_miou_covered"] = 100 * labels_covered.miou
+        out["network_miou_covered"] = 100 * network_covered.miou
+        out["teacher_margin_covered"] = out["label_miou_covered"] - out["network_miou_covered"]
+    return {k: out.get(k) for k in TEACHER_KEYS}
+
+
+TEACHER_KEYS = (
+    "label_miou",
+    "label_coverage",
+    "label_miou_covered",
+    "network_miou_covered",
+    "teacher_margin_covered",
+)
+"""What :func:`score_teacher` gives for each round's training labels."""
 
 
 def mean_of(values: Sequence[float | None]) -> float | None:
@@ -72,6 +117,7 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
                 if s["label_miou"] is not None and s["before"] is not None
             ]
         ),
+        "mean_teacher_margin_covered": mean_of([s.get("teacher_margin_covered") for s in steps]),
     }
     rounds = [s.get("rounds") or [] for s in steps]
     if any(len(r) > 1 for r in rounds):  # per round: what relabelling with the adapted net paid
@@ -81,6 +127,9 @@ def summarize(record: dict[str, Any]) -> dict[str, Any]:
                 "mean_label_miou": mean_of([r[k]["label_miou"] for r in rounds if len(r) > k]),
                 "mean_teacher_margin": mean_of(
                     [r[k]["teacher_margin"] for r in rounds if len(r) > k]
+                ),
+                "mean_teacher_margin_covered": mean_of(
+                    [r[k].get("teacher_margin_covered") for r in rounds if len(r) > k]
                 ),
                 "mean_gain": mean_of([r[k]["gain"] for r in rounds if len(r) > k]),
             }

@@ -33,7 +33,7 @@ from mapsam.adaptation.layout import (
     checkpoint_path,
     round_model_path,
 )
-from mapsam.adaptation.record import score, score_labels, summarize
+from mapsam.adaptation.record import score, score_teacher, summarize
 from mapsam.adaptation.replay import mixed_plan, replay_pool
 from mapsam.adaptation.weight_merge import merge_state
 from mapsam.config import to_dict
@@ -217,6 +217,7 @@ def adapt_scene(
                 f"{train_cfg.batch_size} (the batch size)"
             )
         current = scene_frames(scene, split.train, label_dir)
+        teacher = score_teacher(model, current, device)  # the network as this round starts
         pool = replay_pool(earlier if cfg.mode == "sequential" else [], run.source_frames,
                            cfg.replay)  # fmt: skip
         dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed)
@@ -253,13 +254,13 @@ def adapt_scene(
         if per_domain:  # keep the domain's own set, give the model back the source's
             adapted_bn = run.domain_bn[domain] = bn_state(model, run.params)
             apply_bn_state(model, run.source_bn)
-        label_miou = score_labels(current)
         after = score(model, val, device, adapted_bn)
+        label_miou = teacher["label_miou"]
         rounds.append({
             "round": r + 1,
             "labels": str(label_dir),
             "train_frames": len(current),
-            "label_miou": label_miou,
+            **teacher,
             "teacher_margin": None if None in (label_miou, before) else label_miou - before,
             "after": after,
             "gain": None if None in (after, before) else after - before,
@@ -280,6 +281,7 @@ def adapt_scene(
         "replay_frames": len(pool),
         "val_frames": len(split.val),
         "label_miou": last["label_miou"],
+        "teacher_margin_covered": last["teacher_margin_covered"],
         "domain": domain,
         "before": before,
         "after": last["after"],

@@ -70,7 +70,12 @@ def run(args: argparse.Namespace) -> int:
             after, teacher = r["after"], r["label_miou"]
             scores = f"val mIoU {before:.1f} -> {after:.1f}" if after is not None else "no GT"
             if teacher is not None:
-                scores += f" (labels {teacher:.1f})"
+                scores += f" (labels {teacher:.1f}"
+                if r.get("teacher_margin_covered") is not None:
+                    scores += (f"; on the {r['label_coverage']:.0f}% they cover "
+                               f"{r['label_miou_covered']:.1f} against the network's "
+                               f"{r['network_miou_covered']:.1f}")  # fmt: skip
+                scores += ")"
             named = f" round {r['round']}" if len(step["rounds"]) > 1 else ""
             print(
                 f"{step['scene']}{named}: {r['train_frames']} frames + {step['replay_frames']} "

@@ -116,16 +116,26 @@ def adaptation_figure(runs: Mapping[str, dict[str, Any]]) -> bytes:
 
 def scene_table(rec: dict[str, Any]) -> Table:
     """Per scene: the training labels' mIoU, the source model and the adapted network on the
-    validation frames, the gain, and per relabelling round its labels and gain."""
+    validation frames, the gain, per relabelling round its labels and gain, and (where the run
+    recorded it) the last labels against the network on the pixels they cover."""
     rounds = max((len(st.get("rounds") or [1]) for st in rec["steps"]), default=1)
     extra = [f"round {r + 1}: labels / gain" for r in range(rounds)] if rounds > 1 else []
+    covered = any((st.get("rounds") or [{}])[-1].get("label_coverage") for st in rec["steps"])
+    if covered:
+        extra.append("labels / network on the labels' pixels (coverage)")
     rows = []
     for st in rec["steps"]:
         gain = None if st["after"] is None or st["before"] is None else st["after"] - st["before"]
         cells = [st["scene"], _fmt(st["label_miou"]), _fmt(st["before"]), _fmt(st["after"]),
                  _fmt(gain, True)]  # fmt: skip
-        if extra:
+        if rounds > 1:
             cells += [f"{_fmt(r['label_miou'])} / {_fmt(r['gain'], True)}" for r in st["rounds"]]
+        if covered:
+            last = (st.get("rounds") or [{}])[-1]
+            cells.append(
+                f"{_fmt(last.get('label_miou_covered'))} / "
+                f"{_fmt(last.get('network_miou_covered'))} ({_fmt(last.get('label_coverage'))}%)"
+            )
         rows.append(cells)
     return Table(
         "Adaptation per scene (validation frames, mIoU %)",
