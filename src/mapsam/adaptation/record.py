@@ -6,7 +6,6 @@ before adapting): a scene can only gain where its labels are better than the net
 
 from __future__ import annotations
 
-import itertools
 import statistics
 from collections.abc import Sequence
 from typing import Any
@@ -18,7 +17,7 @@ from torch import nn
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.segmentation.bn_domains import BNState, using_bn
 from mapsam.segmentation.dataset import LabelledFrame, read_labels
-from mapsam.segmentation.inference import Labeler, evaluate
+from mapsam.segmentation.inference import Labeler, evaluate, predictions
 
 
 def score(
@@ -47,29 +46,20 @@ def score_teacher(
     own statistics, before training) on the same pixels of the same frames
     (``network_miou_covered``); their difference is ``teacher_margin_covered``. All None
     without GT."""
-    scored = [s for s in samples if s.scene.has_gt]
     labels_all, labels_covered, network_covered = (ConfusionMatrix() for _ in range(3))
     gt_pixels = covered_pixels = 0
-    labeler = Labeler(model, device, batch_size=4)
-    for _, run in itertools.groupby(scored, key=lambda s: s.scene):
-        frames = list(run)
-        for start in range(0, len(frames), labeler.batch_size):
-            batch = frames[start : start + labeler.batch_size]
-            truths = [s.scene.read_gt(s.frame_id) for s in batch]
-            if not any(t is not None and t.any() for t in truths):
-                continue
-            pred = labeler.predict(np.stack([s.scene.read_rgb(s.frame_id) for s in batch]),
-                                   batch[0].scene)  # fmt: skip
-            for s, truth, net in zip(batch, truths, pred.labels, strict=True):
-                if truth is None or not truth.any():
-                    continue
-                labels = read_labels(s)
-                seen = np.where(labels > 0, truth, 0)  # GT only where the labels say something
-                labels_all.update(labels, truth)
-                labels_covered.update(labels, seen)
-                network_covered.update(net, seen)
-                gt_pixels += int((truth > 0).sum())
-                covered_pixels += int((seen > 0).sum())
+    scored = [s for s in samples if s.scene.has_gt]
+    for s, net in predictions(Labeler(model, device, batch_size=4), scored):
+        truth = s.scene.read_gt(s.frame_id)
+        if truth is None or not truth.any():
+            continue
+        labels = read_labels(s)
+        seen = np.where(labels > 0, truth, 0)  # GT only where the labels say something
+        labels_all.update(labels, truth)
+        labels_covered.update(labels, seen)
+        network_covered.update(net, seen)
+        gt_pixels += int((truth > 0).sum())
+        covered_pixels += int((seen > 0).sum())
     if not gt_pixels:
         return dict.fromkeys(TEACHER_KEYS)
     out = {"label_miou": 100 * labels_all.miou, "label_coverage": 100 * covered_pixels / gt_pixels}

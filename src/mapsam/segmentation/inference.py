@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -25,6 +26,9 @@ from mapsam.segmentation.bn_domains import pick_domain, resolve_domain, using_bn
 from mapsam.segmentation.checkpoint import Checkpoint, load_checkpoint
 from mapsam.segmentation.config import NetworkConfig
 from mapsam.segmentation.model import to_input
+
+if TYPE_CHECKING:
+    from mapsam.segmentation.dataset import LabelledFrame
 
 
 @dataclass
@@ -107,19 +111,26 @@ class Labeler:
             yield batch, self.predict(np.stack([scene.read_rgb(i) for i in batch]), scene)
 
 
+def predictions(
+    labeler: Labeler, samples: Sequence[LabelledFrame]
+) -> Iterator[tuple[LabelledFrame, np.ndarray]]:
+    """Each sample (LabelledFrame) with the network's labels for it, predicted in batches that
+    stay within a scene (its domain picks the statistics)."""
+    for _, run in itertools.groupby(samples, key=lambda s: s.scene):
+        frames = list(run)
+        for start in range(0, len(frames), labeler.batch_size):
+            batch = frames[start : start + labeler.batch_size]
+            rgb = np.stack([s.scene.read_rgb(s.frame_id) for s in batch])
+            yield from zip(batch, labeler.predict(rgb, batch[0].scene).labels, strict=True)
+
+
 def evaluate(labeler: Labeler, samples: Sequence) -> ConfusionMatrix:
     """Confusion matrix of the network over ``samples`` (LabelledFrame) against their labels."""
     from mapsam.segmentation.dataset import read_labels
 
     cm = ConfusionMatrix()
-    for _, run in itertools.groupby(samples, key=lambda s: s.scene):
-        frames = list(run)  # batches stay within a scene: its domain picks the statistics
-        for start in range(0, len(frames), labeler.batch_size):
-            batch = frames[start : start + labeler.batch_size]
-            rgb = np.stack([s.scene.read_rgb(s.frame_id) for s in batch])
-            pred = labeler.predict(rgb, batch[0].scene)
-            for labels, s in zip(pred.labels, batch, strict=True):
-                cm.update(labels, read_labels(s))
+    for s, labels in predictions(labeler, samples):
+        cm.update(labels, read_labels(s))
     return cm
 
 
