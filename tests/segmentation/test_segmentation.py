@@ -15,6 +15,7 @@ from mapsam.cli import main
 from mapsam.data import Scene
 from mapsam.data.label_folder import read_confidence
 from mapsam.errors import InputError
+from mapsam.io import file_sha256
 from mapsam.segmentation.checkpoint import load_checkpoint, save_checkpoint
 from mapsam.segmentation.config import AugmentConfig, SourceConfig, TrainConfig
 from mapsam.segmentation.dataset import SegmentationDataset, augment, scene_frames
@@ -115,6 +116,14 @@ def test_torchvision_state_dict_loads_and_backbone_is_inferred(tmp_path):
     x = torch.randn(1, 3, 48, 64)
     # The auxiliary head is dropped; the main output is the torchvision model's.
     assert torch.allclose(outputs(ckpt.model, x), outputs(tv, x), atol=1e-5)
+
+
+def test_the_same_network_saves_to_the_same_bytes(tmp_path, lite):
+    """A network file's sha256 keys the labels it made: saving it again (a resumed run) must not
+    change it, whatever temporary name the atomic write used."""
+    for name in ("a.pt", "b.pt", "a.pt"):
+        save_checkpoint(tmp_path / name, lite, "efficientnet_lite0", {"a": 1})
+    assert file_sha256(tmp_path / "a.pt") == file_sha256(tmp_path / "b.pt")
 
 
 @pytest.mark.parametrize("prefix", ["model.", "net.", "_model._model.", "module.model."])

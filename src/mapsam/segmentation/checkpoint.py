@@ -97,8 +97,11 @@ def save_checkpoint(
         obj["bn_domains"] = {
             d: {k: v.detach().cpu() for k, v in state.items()} for d, state in bn_domains.items()
         }
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    # Into an open file, not a path: torch names the archive's inner folder after the file, and
+    # the temporary name is random, so the same network would give other bytes on every save
+    # (and another sha256, which keys the labels a network made: a resumed run relabelled).
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(obj, f)
 
 
 def read_file(path: str | Path, trusted: bool = False) -> Any:
