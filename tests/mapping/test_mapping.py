@@ -481,3 +481,17 @@ def test_more_threads_give_the_same_map_and_renders():
     assert np.array_equal(ra.depth, rb.depth) and np.array_equal(ra.label, rb.label)
     with pytest.raises(InputError, match="threads"):
         SemanticMap(threads=0)
+
+
+def test_map_updates_leave_torch_thread_count_as_it_was():
+    """numba's OpenMP layer shares its thread count with torch: a map update must not hand a
+    process that chose one torch thread all the cores (its training would spin beside others)."""
+    room = furnished_room()
+    frame = room.frames(orbit_poses(room, 1), pinhole(SIZE), SIZE)[0]
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        SemanticMap(threads=1).integrate(frame.depth, frame.K_depth, frame.pose, labels=frame.gt)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

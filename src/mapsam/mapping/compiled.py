@@ -32,13 +32,18 @@ parallel_jit = numba.njit(cache=True, nogil=True, error_model="numpy", parallel=
 @contextlib.contextmanager
 def compiled_threads(threads: int) -> Iterator[None]:
     """Parallel loops started by the calling thread use ``threads`` threads inside (numba's
-    count is per calling thread; restored on exit)."""
-    before = numba.get_num_threads()
+    count is per calling thread; restored on exit). Under numba's OpenMP layer the count is
+    OpenMP's, which torch uses too: torch's is restored as well, or a process that set torch to
+    one thread would train on all cores after its first map update (and, beside other jobs,
+    several times slower)."""
+    before, torch_before = numba.get_num_threads(), torch.get_num_threads()
     numba.set_num_threads(threads)
     try:
         yield
     finally:
         numba.set_num_threads(before)
+        if torch.get_num_threads() != torch_before:
+            torch.set_num_threads(torch_before)
 
 
 def check_threads(threads: int) -> int:
