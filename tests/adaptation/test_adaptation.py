@@ -688,6 +688,13 @@ def test_a_second_round_labels_with_the_adapted_network_and_resumes(inputs, tmp_
     kept = round_model_path(tmp_path / "whole", 0, "target_0", 0)
     assert stage["params"]["checkpoint"] == file_sha256(kept), "labelled by round 1's network"
     assert load_checkpoint(kept).bn_domains["target_0"], "with its domain's batch norm"
+    r2_metrics = json.loads(
+        SceneRun(labels_root(tmp_path / "whole", 1), "target_0").metrics.read_text()
+    )
+    assert set(r2_metrics["dirs"]) == {"deeplab", "pseudo"}, "pseudo-label rounds skip SAM"
+    assert {"deeplab", "pseudo"} <= set(r2_metrics["evaluation"]) and "refined" not in r2_metrics[
+        "evaluation"
+    ]
     assert whole["steps"][0]["after"] == second["after"]
     assert [r["round"] for r in whole["summary"]["rounds"]] == [1, 2]
 
@@ -702,7 +709,10 @@ def test_a_second_round_labels_with_the_adapted_network_and_resumes(inputs, tmp_
     with pytest.raises(KeyboardInterrupt):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "killed", cfg, [source], [source])
     monkeypatch.setattr(sequence, "fit", real_fit)
+    r2_stage = labels_root(tmp_path / "killed", 1) / "target_0" / "deeplab" / "stage.json"
+    labelled = r2_stage.stat().st_mtime_ns
     resumed = adapt_sequence(scenes[:1], ckpt, tmp_path / "killed", cfg, [source], [source])
+    assert r2_stage.stat().st_mtime_ns == labelled, "round 2's labels reused, not made again"
     assert resumed["steps"][0]["rounds"][1]["after"] == second["after"]
     a = load_checkpoint(tmp_path / "whole" / MODELS_DIR / "target_0.pt")
     b = load_checkpoint(tmp_path / "killed" / MODELS_DIR / "target_0.pt")

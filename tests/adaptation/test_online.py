@@ -187,6 +187,8 @@ def test_cli_online_over_a_scene_with_refined_labels(stream, tmp_path, capsys):
     # Frames 0 (the first with GT) and 10 are scored, both models, with their matrices.
     assert [s["frame"] for s in record["scored"]] == [0, 10] and status["source_miou"] is not None
     assert status["label_miou"] is not None and status["keyframe_live_miou"] is not None
+    assert 0 < status["label_coverage"] <= 100 and status["keyframe_live_miou_covered"] is not None
+    assert status["label_miou_covered"] >= status["label_miou"], "covered pixels only: no misses"
     assert {"live_miou", "source_miou", "live", "source"} <= set(record["scored"][0])
     assert record["last_third"]["from_frame"] == 8 and record["last_third"]["scored_frames"] == 1
     # model.pt is saved as `mapsam adapt` saves it: the source weights, the domain's set beside.

@@ -34,9 +34,9 @@ if TYPE_CHECKING:
 
 
 class SceneLabeller:
-    """Labels a scene with the full pipeline (segment, map, render, refine) using the network it
-    is given; each round's outputs live in a pipeline run of their own
-    (:func:`mapsam.adaptation.layout.labels_root`) and are reused on resume."""
+    """Labels a scene with the pipeline (segment, map, render, and refine when the labels are
+    the refined ones) using the network it is given; each round's outputs live in a pipeline
+    run of their own (:func:`mapsam.adaptation.layout.labels_root`) and are reused on resume."""
 
     def __init__(self, root: Path, cfg: AdaptConfig, device: torch.device) -> None:
         self.root = root
@@ -47,7 +47,7 @@ class SceneLabeller:
     def __call__(self, scene_dir: Path, model: nn.Module, weights: Path, round_: int = 0) -> Path:
         from mapsam.refinement.backends import build_sam
 
-        if self._sam is None:
+        if self._sam is None and self.job.refines:
             self._sam = build_sam(self.job.cfg.sam)
         job = dataclasses.replace(self.job, root=labels_root(self.root, round_))
         return job.run(scene_dir, job.models(model, weights, self._sam, self.device))
@@ -73,13 +73,18 @@ def labelling_config(cfg: AdaptConfig) -> RunConfig:
 class LabelJob:
     """The pipeline on one scene of ``RUN/labels``; returns its ``labels`` folder. As a job of
     :mod:`mapsam.pipeline.executor` it labels with the source ``checkpoint`` (the independent
-    mode's teacher for every scene), loaded once per worker."""
+    mode's teacher for every scene), loaded once per worker. Pseudo-labels stop the pipeline
+    after the ray cast: SAM would refine labels nobody trains on."""
 
     root: Path
     cfg: RunConfig
     labels: str
     checkpoint: Path | None = None
     device: str = "auto"
+
+    @property
+    def refines(self) -> bool:
+        return self.labels == "refined"
 
     def models(self, model: nn.Module, weights: Path, sam: Any, device: torch.device) -> Models:
         """The pipeline's models around ``model``; its weights file ``weights`` keys the labels."""
@@ -92,7 +97,7 @@ class LabelJob:
     def models_key(self) -> str:
         from mapsam.pipeline.stage_dir import params_key
 
-        sam = to_dict(self.cfg.sam)
+        sam = to_dict(self.cfg.sam) if self.refines else None
         return params_key({"checkpoint": str(self.checkpoint), "sam": sam, "device": self.device})
 
     def load_models(self) -> Models:
@@ -100,12 +105,13 @@ class LabelJob:
 
         device = pick_device(self.device)
         model = load_checkpoint(self.checkpoint, device=device).model
-        return self.models(model, self.checkpoint, build_sam(self.cfg.sam), device)
+        sam = build_sam(self.cfg.sam) if self.refines else None
+        return self.models(model, self.checkpoint, sam, device)
 
     def run(self, scene_dir: Path, models: Models) -> Path:
         from mapsam.pipeline.run import run_scene
 
-        metrics = run_scene(Path(scene_dir), self.root, self.cfg, models)
+        metrics = run_scene(Path(scene_dir), self.root, self.cfg, models, refine=self.refines)
         return self.root / metrics["dirs"][self.labels]
 
 

@@ -30,6 +30,7 @@ from torch import nn
 
 from mapsam import labels as nyu40
 from mapsam.adaptation.config import OnlineConfig
+from mapsam.adaptation.record import TeacherTally
 from mapsam.data.frame import Frame
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.mapping import MapConfig, RenderConfig, SemanticMap
@@ -67,10 +68,18 @@ class OnlineStatus:
     source_miou: float | None = None
     """mIoU (%) of the source model (the starting network) over the same frames."""
     label_miou: float | None = None
-    """mIoU (%) of the training labels of the keyframes that have GT: what the rounds learn."""
+    """mIoU (%) of the training labels of the keyframes that have GT (unlabelled pixels counted
+    as misses): what the rounds learn."""
     keyframe_live_miou: float | None = None
     """mIoU (%) of the live model on those keyframes as they came in: a round can only teach
     where ``label_miou`` is above it (the teacher's margin)."""
+    label_coverage: float | None = None
+    """% of those keyframes' GT pixels that their training labels cover."""
+    label_miou_covered: float | None = None
+    """The training labels' mIoU (%) on the pixels they cover."""
+    keyframe_live_miou_covered: float | None = None
+    """The live model's on the same pixels: the teacher's margin without the pixels the young
+    map has not seen (:class:`mapsam.adaptation.record.TeacherTally`)."""
 
     def line(self) -> str:
         parts = [
@@ -244,7 +253,7 @@ class OnlineLoop:
         self.scored: list[ScoredFrame] = []
         self._confusion = ConfusionMatrix()
         self._source_confusion = ConfusionMatrix()
-        self._label_confusion = ConfusionMatrix()
+        self._teacher = TeacherTally()
         self._keyframe_confusion = ConfusionMatrix()
         self._thread: threading.Thread | None = None
         self._pending: dict | None = None
@@ -325,10 +334,14 @@ class OnlineLoop:
             self.buffer.append((frame.rgb, target))
             self.status.keyframes += 1
             if frame.has_gt:
-                self._label_confusion.update(target, frame.gt)
+                st = self.status
+                self._teacher.update(target, live, frame.gt)
                 self._keyframe_confusion.update(live, frame.gt)
-                self.status.label_miou = 100 * self._label_confusion.miou
-                self.status.keyframe_live_miou = 100 * self._keyframe_confusion.miou
+                teacher = self._teacher.scores()
+                st.label_miou, st.label_coverage = teacher["label_miou"], teacher["label_coverage"]
+                st.label_miou_covered = teacher["label_miou_covered"]
+                st.keyframe_live_miou_covered = teacher["network_miou_covered"]
+                st.keyframe_live_miou = 100 * self._keyframe_confusion.miou
 
     def _start_round(self) -> None:
         self._since_round = 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import statistics
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -34,40 +35,57 @@ def score(
         return 100 * evaluate(Labeler(model, device, batch_size=4), samples).miou
 
 
+@dataclass
+class TeacherTally:
+    """Training labels against GT, beside the network on the same pixels of the same frames.
+
+    The labels' mIoU with unlabelled pixels counted as misses (``label_miou``) is a lower bound
+    of what they teach: it counts the pixels the map never saw. So the labels are also scored on
+    the pixels they cover (``label_miou_covered``, ``label_coverage`` % of the GT pixels) beside
+    the network there (``network_miou_covered``); their difference is
+    ``teacher_margin_covered``. Shared by ``adapt``'s rounds and the online loop's keyframes."""
+
+    labels_all: ConfusionMatrix = field(default_factory=ConfusionMatrix)
+    labels_covered: ConfusionMatrix = field(default_factory=ConfusionMatrix)
+    network_covered: ConfusionMatrix = field(default_factory=ConfusionMatrix)
+    gt_pixels: int = 0
+    covered_pixels: int = 0
+
+    def update(self, labels: np.ndarray, network: np.ndarray, truth: np.ndarray) -> None:
+        """Add one frame: its training labels, the network's prediction, its GT."""
+        seen = np.where(labels > 0, truth, 0)  # GT only where the labels say something
+        self.labels_all.update(labels, truth)
+        self.labels_covered.update(labels, seen)
+        self.network_covered.update(network, seen)
+        self.gt_pixels += int((truth > 0).sum())
+        self.covered_pixels += int((seen > 0).sum())
+
+    def scores(self) -> dict[str, float | None]:
+        """The :data:`TEACHER_KEYS` in %; None where no GT (or no labelled GT pixel) was seen."""
+        out: dict[str, float] = {}
+        if self.gt_pixels:
+            out["label_miou"] = 100 * self.labels_all.miou
+            out["label_coverage"] = 100 * self.covered_pixels / self.gt_pixels
+        if self.covered_pixels:
+            out["label_miou_covered"] = 100 * self.labels_covered.miou
+            out["network_miou_covered"] = 100 * self.network_covered.miou
+            out["teacher_margin_covered"] = out["label_miou_covered"] - out["network_miou_covered"]
+        return {k: out.get(k) for k in TEACHER_KEYS}
+
+
 def score_teacher(
     model: nn.Module, samples: Sequence[LabelledFrame], device: torch.device
 ) -> dict[str, float | None]:
-    """How good the training labels are, and how much better than the network they teach.
-
-    ``label_miou``: the labels against GT, unlabelled pixels counted as misses. That margin over
-    the network's validation score is a lower bound: it compares other frames and counts the
-    pixels the map never saw. So the labels are also scored on the pixels they cover
-    (``label_miou_covered``, ``label_coverage`` % of the GT pixels) beside the network (with its
-    own statistics, before training) on the same pixels of the same frames
-    (``network_miou_covered``); their difference is ``teacher_margin_covered``. All None
+    """How good a round's training labels are, and how much better than the network they teach
+    (:class:`TeacherTally`; the network with its own statistics, before training). All None
     without GT."""
-    labels_all, labels_covered, network_covered = (ConfusionMatrix() for _ in range(3))
-    gt_pixels = covered_pixels = 0
+    tally = TeacherTally()
     scored = [s for s in samples if s.scene.has_gt]
     for s, net in predictions(Labeler(model, device, batch_size=4), scored):
         truth = s.scene.read_gt(s.frame_id)
-        if truth is None or not truth.any():
-            continue
-        labels = read_labels(s)
-        seen = np.where(labels > 0, truth, 0)  # GT only where the labels say something
-        labels_all.update(labels, truth)
-        labels_covered.update(labels, seen)
-        network_covered.update(net, seen)
-        gt_pixels += int((truth > 0).sum())
-        covered_pixels += int((seen > 0).sum())
-    if not gt_pixels:
-        return dict.fromkeys(TEACHER_KEYS)
-    out = {"label_miou": 100 * labels_all.miou, "label_coverage": 100 * covered_pixels / gt_pixels}
-    if covered_pixels:
-        out["label_miou_covered"] = 100 * labels_covered.miou
-        out["network_miou_covered"] = 100 * network_covered.miou
-        out["teacher_margin_covered"] = out["label_miou_covered"] - out["network_miou_covered"]
-    return {k: out.get(k) for k in TEACHER_KEYS}
+        if truth is not None and truth.any():
+            tally.update(read_labels(s), net, truth)
+    return tally.scores()
 
 
 TEACHER_KEYS = (

@@ -116,6 +116,7 @@ def run_scene(
     cache=None,
     notices: bool = True,
     voxel_choice: VoxelChoice | None = None,
+    refine: bool = True,
 ) -> dict[str, Any]:
     """All stages on one scene; returns (and writes) its metrics and timings.
 
@@ -123,6 +124,8 @@ def run_scene(
     embeddings; by default each call keeps its own. ``notices=False`` keeps quiet what an
     earlier call on the scene said already (an experiment's later cells). ``voxel_choice``: the
     scene's choice for ``--voxel auto`` when made already (:func:`scene_voxels`).
+    ``refine=False`` stops after the ray cast: a caller that wants only the pseudo-labels (an
+    adaptation round on ``--labels pseudo``) does not pay for SAM, and ``models.sam`` may be None.
     """
     from mapsam.refinement import EmbeddingCache
 
@@ -214,27 +217,29 @@ def run_scene(
     rc = cfg.refine
     options = rc.options()  # the preset, parsed once for every frame and record
     sam_size = rc.sam_input_size(scene.working_size)  # the pseudo-labels' size
-    rgb_scene = scene if sam_size == scene.working_size else Scene(scene_dir, size=None)
-    refined_dir = out.refined(voxel, rc, sam_size, options)
-    refined = StageDir(
-        refined_dir,
-        {
-            "pseudo": pseudo.key,
-            "refine": to_dict(rc),
-            "sam": models.sam.model_id,
-            "rgb_size": list(rgb_scene.working_size),
-        },
-        stages.refined_files(refined_dir),
-    )
-    labelled = {"deeplab": seg, "pseudo": pseudo, "refined": refined}
-    cache = cache if cache is not None else EmbeddingCache()
-    timings["refine"] = stages.cached(
-        refined,
-        render_ids,
-        lambda todo: stages.refine(
-            rgb_scene, todo, pseudo.path, refined.path, rc, options, models.sam, cache, refined
-        ),
-    )
+    labelled = {"deeplab": seg, "pseudo": pseudo}
+    if refine:
+        rgb_scene = scene if sam_size == scene.working_size else Scene(scene_dir, size=None)
+        refined_dir = out.refined(voxel, rc, sam_size, options)
+        refined = StageDir(
+            refined_dir,
+            {
+                "pseudo": pseudo.key,
+                "refine": to_dict(rc),
+                "sam": models.sam.model_id,
+                "rgb_size": list(rgb_scene.working_size),
+            },
+            stages.refined_files(refined_dir),
+        )
+        labelled["refined"] = refined
+        cache = cache if cache is not None else EmbeddingCache()
+        timings["refine"] = stages.cached(
+            refined,
+            render_ids,
+            lambda todo: stages.refine(
+                rgb_scene, todo, pseudo.path, refined.path, rc, options, models.sam, cache, refined
+            ),
+        )
     metrics: dict[str, Any] = {
         "scene": scene.name,
         "scene_id": scene_id(scene, fingerprint),
@@ -247,9 +252,9 @@ def run_scene(
         },
         "voxel_size": voxel,
         "voxel_choice": voxel_choice.to_dict() if auto else None,
-        "strategy": rc.strategy,
-        "options": preset_string(options),
-        "sam_size": format_size(sam_size),
+        "strategy": rc.strategy if refine else None,
+        "options": preset_string(options) if refine else None,
+        "sam_size": format_size(sam_size) if refine else None,
         "timings": timings,
         "dirs": {name: os.path.relpath(stage.path, run_root) for name, stage in labelled.items()},
         "keys": {name: stage.key for name, stage in labelled.items()},
@@ -258,7 +263,7 @@ def run_scene(
         metrics["evaluation"] = stages.evaluate(
             scene,
             eval_ids,
-            {"deeplab": seg.path, "pseudo": pseudo.path, "refined": refined.path},
+            {name: stage.path for name, stage in labelled.items()},
             cfg.evaluation,
         )
     else:
