@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mapsam import labels as nyu40
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.segmentation.bn_domains import BNState, using_bn
 from mapsam.segmentation.dataset import LabelledFrame, read_labels
@@ -53,12 +54,13 @@ class TeacherTally:
 
     def update(self, labels: np.ndarray, network: np.ndarray, truth: np.ndarray) -> None:
         """Add one frame: its training labels, the network's prediction, its GT."""
-        seen = np.where(labels > 0, truth, 0)  # GT only where the labels say something
+        # GT only where the labels say something
+        seen = np.where(labels != nyu40.UNKNOWN, truth, nyu40.UNKNOWN)
         self.labels_all.update(labels, truth)
         self.labels_covered.update(labels, seen)
         self.network_covered.update(network, seen)
-        self.gt_pixels += int((truth > 0).sum())
-        self.covered_pixels += int((seen > 0).sum())
+        self.gt_pixels += int((truth != nyu40.UNKNOWN).sum())
+        self.covered_pixels += int((seen != nyu40.UNKNOWN).sum())
 
     def scores(self) -> dict[str, float | None]:
         """The :data:`TEACHER_KEYS` in %; None where no GT (or no labelled GT pixel) was seen."""
