@@ -594,7 +594,7 @@ def test_recipes_set_their_settings_together_and_given_flags_override():
     assert default.recipe == "bn-domain"
     assert (default.mode, default.bn, default.train_params) == ("independent", "domain", "bn")
     assert (default.merge, default.replay.mix, default.augment.crop) == (1.0, 0.0, 0.5)
-    assert (default.train.loss, default.rounds) == ("plain", 2)
+    assert (default.train.loss, default.rounds) == ("plain", 1)
     thesis = AdaptConfig(recipe="thesis").resolved()
     assert (thesis.train_params, thesis.merge, thesis.train.loss) == ("all", 0.5, "balanced")
     for name, recipe in RECIPES.items():  # every recipe runs as it is: none refuses itself

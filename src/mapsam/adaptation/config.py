@@ -84,8 +84,8 @@ RECIPES: dict[str, Recipe] = {
     "bn-domain": Recipe(
         "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
         "each scene from the source model, only batch norm's scale and shift trained and kept "
-        "per domain, half crops, unweighted loss: the measured best (+4.2 mean gain in one "
-        "round on three unseen scenes, nothing lost on the source)",
+        "per domain, half crops, unweighted loss: the measured best (+3.8 mean gain in one "
+        "round over fifteen scenes of five seeds, nothing lost on the source)",
     ),
     "head-domain": Recipe(
         "independent", "domain", "bn-head", 1.0, 0.0, 0.5, "plain",
@@ -157,12 +157,13 @@ class AdaptConfig:
         "the recipe's",
     )
     rounds: int = option(
-        2,
+        1,
         "relabelling rounds per scene: after a scene adapts, the pipeline labels it again "
         "with the adapted network and the scene adapts again from its start on the new labels "
-        "(the labelling runs here with the --labels-from run's settings; measured: a second "
-        "round adds +1.5 to the mean gain, for ~6 min of labelling per 300-frame scene on 2 "
-        "cores; 1 = adapt once on the first labels)",
+        "(the labelling runs here with the --labels-from run's settings, ~6 min per 300-frame "
+        "scene on 2 cores). Measured on five seeds, a second round adds +0.56 to the mean gain "
+        "and deepens the losses of a scene the first round lowered, so 1 (adapt once on the "
+        "first labels) is the default",
     )
     labels: TrainingLabels = option("refined", "train on the pipeline's refined or pseudo labels")
     labels_from: Path | None = option(
