@@ -30,6 +30,7 @@ from mapsam.data.label_folder import read_labels
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json
 from mapsam.pipeline.layout import CONFIG_FILE
+from mapsam.segmentation.feature_cache import upsample
 
 LABEL_SETS = ("deeplab", "pseudo", "refined")
 
@@ -41,7 +42,7 @@ def at_stride(labels: np.ndarray, stride: int) -> np.ndarray:
     votes[:, nyu40.UNKNOWN] = 0
     h, w = labels.shape
     cells = F.adaptive_avg_pool2d(votes, (max(1, h // stride), max(1, w // stride)))
-    up = F.interpolate(cells, (h, w), mode="bilinear", align_corners=False)[0]
+    up = upsample(cells, (h, w))[0]
     out = up.argmax(0).numpy().astype(np.uint8)
     out[up.amax(0).numpy() == 0] = nyu40.UNKNOWN
     return out
