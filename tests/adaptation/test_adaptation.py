@@ -438,11 +438,38 @@ def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs
     assert not torch.equal(auto.predict(rgb, scene).probs, plain.predict(rgb, scene).probs)
     assert _same_weights(adapted.model.state_dict(), own)
     cfg.bn = "adapt"
-    with pytest.raises(InputError, match="it needs --bn domain, not --bn adapt"):
+    with pytest.raises(InputError, match="it needs --bn blend or domain, not --bn adapt"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run2", cfg, [source], [source])
     with pytest.raises(InputError, match=r"--mix 1 \(from --recipe sequential-replay\)"):
         adapt_sequence(scenes[:1], ckpt, tmp_path / "run3",
                        dataclasses.replace(config(labels_run), train_params="bn"))  # fmt: skip
+
+
+def test_blended_batch_norm_holds_statistics_the_share_of_the_way_to_the_scene(inputs, tmp_path):
+    from mapsam.adaptation.layout import MODELS_DIR
+    from mapsam.segmentation.bn_domains import STATISTICS
+
+    scenes, source, labels_run, ckpt = inputs
+    source_net = load_checkpoint(ckpt).model.state_dict()
+    domain = {}
+    for share in (0.0, 0.5, 1.0):
+        cfg = config(labels_run)
+        cfg.recipe, cfg.stats_share, cfg.bn_lr = "bn-blend", share, 1e-2
+        rec = adapt_sequence(scenes[:1], ckpt, tmp_path / f"run{share}", cfg, [source], [source])
+        assert rec["config"]["bn"] == "blend" and rec["config"]["train_params"] == "bn"
+        adapted = load_checkpoint(tmp_path / f"run{share}" / MODELS_DIR / "target_0.pt")
+        assert _same_weights(adapted.model.state_dict(), source_net), "the source runs the source"
+        domain[share] = adapted.bn_domains["target_0"]
+    means = [k for k in domain[1.0] if k.endswith(STATISTICS[:2])]
+    assert means and all(torch.equal(domain[0.0][k], source_net[k]) for k in means)
+    assert any(not torch.allclose(domain[1.0][k], source_net[k]) for k in means)
+    # Held while training: the half-way set is the midpoint of the source's and the scene's.
+    for k in means:
+        assert torch.allclose(domain[0.5][k], (source_net[k] + domain[1.0][k]) / 2, atol=1e-5)
+    scale = [k for k in domain[0.0] if k.endswith(".weight")]
+    assert any(not torch.equal(domain[0.0][k], source_net[k]) for k in scale), "scale trained"
+    with pytest.raises(InputError, match=r"--stats-share 1\.5: must be in"):
+        AdaptConfig(stats_share=1.5).resolved()
 
 
 def test_only_independent_labelling_is_spread_over_workers(inputs):
@@ -623,6 +650,7 @@ def test_cli_adapt_states_its_recipe_and_refuses_contradictions(inputs, tmp_path
         main(["adapt", "--help"])
     text = "".join(capsys.readouterr().out.split())
     assert "(default:bn-domain)" in text and "bn-domain:eachscenefromthesourcemodel" in text
+    assert "bn-blend:asbn-domain,butbatchnorm" in text
     out = tmp_path / "refused"
     args = ["adapt", str(scenes[0]), "--checkpoint", str(ckpt), "--out", str(out),
             "--labels-from", str(labels_run)]  # fmt: skip
@@ -677,7 +705,7 @@ def test_a_second_round_labels_with_the_adapted_network_and_resumes(inputs, tmp_
     run_cfg.map.voxel_size = 0.1
     write_json(tmp_path / "pipeline.json", to_dict(run_cfg))
     cfg = config(labels_run)
-    cfg.recipe, cfg.rounds, cfg.labels = "bn-domain", 2, "pseudo"
+    cfg.recipe, cfg.rounds, cfg.labels = "bn-blend", 2, "pseudo"
     cfg.pipeline_config, cfg.bn_lr = tmp_path / "pipeline.json", 1e-2
     whole = adapt_sequence(scenes[:1], ckpt, tmp_path / "whole", cfg, [source], [source])
     first, second = whole["steps"][0]["rounds"]

@@ -150,6 +150,34 @@ def test_per_domain_rounds_leave_the_source_tensors_and_swap_the_domain_set_in(s
     assert first.index == 0 and np.array_equal(first.live.matrix, first.source.matrix)
 
 
+def test_blended_rounds_hold_statistics_the_share_of_the_way_to_the_buffer(stream):
+    from mapsam.adaptation.online import Trainer
+    from mapsam.segmentation.bn_domains import STATISTICS
+
+    scene_dir, *_ = stream
+    samples = [(f.rgb, f.gt) for f in list(Scene(scene_dir, size=SIZE))[:4]]
+    torch.manual_seed(0)
+    model = build_model("mobilenet_v3_large", pretrained=False)
+    source = {k: v.clone() for k, v in model.state_dict().items()}
+    states = {}
+    for share in (0.0, 0.5, 1.0):
+        cfg = loop_config(bn="blend", stats_share=share, bn_lr=0.05)
+        states[share], _ = Trainer(model, cfg, torch.device("cpu")).run_round(samples)
+    stats = [k for k in states[0.0] if k.endswith(STATISTICS[:2])]
+    assert stats and all(torch.equal(states[0.0][k], source[k]) for k in stats)
+    assert any(not torch.allclose(states[1.0][k], source[k]) for k in stats)
+    for k in stats:  # held while the round trained: the midpoint of the start's and the buffer's
+        assert torch.allclose(states[0.5][k], (source[k] + states[1.0][k]) / 2, atol=1e-5)
+    scale = [k for k in states[0.0] if k.endswith(".weight")]
+    assert any(not torch.equal(states[0.0][k], source[k]) for k in scale), "scale trained"
+    # Held across rounds too: at share 0 the statistics never leave the start's.
+    trainer = Trainer(model, loop_config(bn="blend", stats_share=0.0), torch.device("cpu"))
+    trainer.run_round(samples)
+    again, _ = trainer.run_round(samples)
+    assert all(torch.equal(again[k], source[k]) for k in stats)
+    assert all(torch.equal(v, source[k]) for k, v in model.state_dict().items())
+
+
 def test_last_part_sums_the_matrices_of_the_stream_s_last_third():
     from mapsam.adaptation.online import ScoredFrame, last_part
     from mapsam.evaluation import ConfusionMatrix
@@ -227,6 +255,8 @@ def test_bad_periods_are_clear_errors():
     model = build_model("mobilenet_v3_large", pretrained=False)
     with pytest.raises(InputError, match="keyframe_every 0: must be >= 1"):
         OnlineLoop(model, None, loop_config(keyframe_every=0))
+    with pytest.raises(InputError, match=r"stats share 1\.5: need one of blend, domain"):
+        OnlineLoop(model, None, loop_config(bn="blend", stats_share=1.5))
 
 
 def test_the_trainer_takes_the_optimizer_it_is_told(stream):

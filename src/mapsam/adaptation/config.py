@@ -31,7 +31,10 @@ TrainingLabels = Literal["refined", "pseudo"]
 
 
 AdaptMode = Literal["sequential", "independent"]
-BNMode = Literal["domain", "adapt", "frozen"]
+BNMode = Literal["blend", "domain", "adapt", "frozen"]
+OnlineBN = Literal["blend", "domain"]
+PER_DOMAIN_BN = ("blend", "domain")
+"""The batch-norm modes that keep a set per domain beside the source's."""
 TrainedParams = Literal["all", "bn", "bn-head"]
 
 
@@ -84,8 +87,15 @@ RECIPES: dict[str, Recipe] = {
     "bn-domain": Recipe(
         "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
         "each scene from the source model, only batch norm's scale and shift trained and kept "
-        "per domain, half crops, unweighted loss: the measured best (+3.8 mean gain in one "
+        "per domain, half crops, unweighted loss: the measured best on the mean (+3.8 in one "
         "round over fifteen scenes of five seeds, nothing lost on the source)",
+    ),
+    "bn-blend": Recipe(
+        "independent", "blend", "bn", 1.0, 0.0, 0.5, "plain",
+        "as bn-domain, but batch norm's statistics set once half-way from the source's to the "
+        "scene's and held while scale and shift train: the safer choice where the source "
+        "model is already good for the place (measured: fewer scenes lost, less gain where "
+        "the source model is weak)",
     ),
     "head-domain": Recipe(
         "independent", "domain", "bn-head", 1.0, 0.0, 0.5, "plain",
@@ -137,16 +147,23 @@ class AdaptConfig:
     )
     bn: BNMode | None = option(
         None,
-        "batch norm: domain = statistics adapted per domain and stored beside the source's, "
-        "picked by the scene at inference; adapt = one set that follows training; "
-        "frozen = the source statistics throughout; default: the recipe's",
+        "batch norm: blend = statistics estimated once on the scene's training frames, taken "
+        "--stats-share of the way from the source's and held while training; domain = "
+        "statistics that follow the training batches; both stored per domain beside the "
+        "source's and picked by the scene at inference; adapt = one set that follows "
+        "training; frozen = the source statistics throughout; default: the recipe's",
+    )
+    stats_share: float = option(
+        0.5,
+        "under --bn blend: the share of the way from the source's batch-norm statistics to "
+        "the scene's own (0 = the source's, 1 = the scene's alone, as AdaBN)",
     )
     train_params: TrainedParams | None = option(
         None,
         "which weights a scene trains: all; bn = only batch norm's scale and shift, kept per "
         "domain beside its statistics; bn-head = those and the decoder head, kept per domain "
-        "(both need --bn domain and no replay, so nothing the source domain uses changes); "
-        "default: the recipe's",
+        "(both need --bn blend or domain and no replay, so nothing the source domain uses "
+        "changes); default: the recipe's",
     )
     bn_lr: float = option(BN_LR, BN_LR_HELP)
     head_lr: float = option(HEAD_LR, HEAD_LR_HELP)
@@ -204,11 +221,13 @@ class AdaptConfig:
 
         replay = dataclasses.replace(self.replay, mix=value["mix"]).validate()
         per_domain = value["train_params"] != "all"
-        if per_domain and value["bn"] != "domain":
+        if per_domain and value["bn"] not in PER_DOMAIN_BN:
             raise InputError(
                 f"{describe('train_params')} keeps the trained parameters per domain: it needs "
-                f"--bn domain, not {describe('bn')}"
+                f"--bn blend or domain, not {describe('bn')}"
             )
+        if not 0 <= self.stats_share <= 1:
+            raise InputError(f"--stats-share {self.stats_share:g}: must be in [0, 1]")
         if per_domain and value["mix"] > 0:
             raise InputError(
                 f"{describe('train_params')} trains only per-domain parameters, and "
@@ -267,6 +286,13 @@ class OnlineConfig:
         "kept as the stream's domain's own set beside the source's (the live model's own "
         "weights stay the source's; as `mapsam adapt`'s default recipe)",
     )
+    bn: OnlineBN = option(
+        "domain",
+        "batch norm: domain = statistics follow the rounds' training batches; blend = at each "
+        "round's start, estimated on the whole keyframe buffer, taken --stats-share of the way "
+        "from the starting model's, and held while the round trains",
+    )
+    stats_share: float = option(0.5, "under --bn blend: the share of the way to the buffer's")
     bn_lr: float = option(BN_LR, BN_LR_HELP)
     head_lr: float = option(HEAD_LR, HEAD_LR_HELP)
     domain: str = option(
@@ -292,6 +318,11 @@ class OnlineConfig:
         if self.train_params not in get_args(TrainedParams):
             raise InputError(
                 f"train_params {self.train_params!r}: one of {', '.join(get_args(TrainedParams))}"
+            )
+        if self.bn not in get_args(OnlineBN) or not 0 <= self.stats_share <= 1:
+            raise InputError(
+                f"bn {self.bn!r}, stats share {self.stats_share:g}: need one of "
+                f"{', '.join(get_args(OnlineBN))} and a share in [0, 1]"
             )
         if not self.domain or self.domain == SOURCE:
             raise InputError(

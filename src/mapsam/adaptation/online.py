@@ -19,6 +19,7 @@ same frames.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import threading
 from collections import deque
 from dataclasses import asdict, dataclass
@@ -40,10 +41,12 @@ from mapsam.segmentation.bn_domains import (
     apply_bn_state,
     bn_state,
     domain_rates,
+    settle_statistics,
     train_domain_only,
 )
 from mapsam.segmentation.dataset import training_pair
 from mapsam.segmentation.inference import Labeler
+from mapsam.segmentation.model import image_batches
 from mapsam.segmentation.train import class_weights, make_optimizer, train_mode, train_step
 
 
@@ -151,9 +154,11 @@ class Trainer:
     ``fit``'s (:func:`mapsam.segmentation.train.train_step`). The learning rate stays at
     ``lr`` (``bn_lr`` / ``head_lr`` for per-domain parameters): a stream has no known length
     for a schedule to decay over. With ``params`` (the domain's own, see
-    :func:`mapsam.segmentation.bn_domains.train_domain_only`) only those train, batch-norm
-    statistics follow the stream's batches, and a round returns the domain's set
-    (:func:`bn_state`) instead of every weight."""
+    :func:`mapsam.segmentation.bn_domains.train_domain_only`) only those train and a round
+    returns the domain's set (:func:`bn_state`) instead of every weight. Batch-norm statistics
+    follow the stream's batches (``bn`` domain) or, under ``bn`` blend, are set at the start
+    of each round from the whole buffer, a share of the way from the starting ones, and held
+    while it trains (as ``mapsam adapt --bn blend``)."""
 
     def __init__(
         self,
@@ -168,6 +173,7 @@ class Trainer:
         self.params = train_domain_only(self.model, cfg.train_params)
         if start is not None:  # go on from the domain's set of an earlier run
             apply_bn_state(self.model, start)
+        self.prior = bn_state(self.model)  # what a round's statistics blend from (bn blend)
         rates = domain_rates(self.model, self.params, cfg.bn_lr, cfg.head_lr)
         self.optimizer = make_optimizer(self.model, cfg.train, rates)
         self.rounds = 0
@@ -188,9 +194,18 @@ class Trainer:
                 np.bincount(lab.ravel(), minlength=nyu40.NUM_CLASSES + 1) for _, lab in samples
             )
             weights = class_weights(counts).to(self.device)
-        train_mode(self.model, cfg.train)
-        losses = []
         batch = max(2, min(cfg.train.batch_size, len(samples)))
+        train = cfg.train
+        if cfg.bn == "blend":  # the buffer's statistics, a share of the way from the prior's
+            apply_bn_state(self.model, self.prior)
+            images = [rgb for rgb, _ in samples]
+            if len(images) >= 2:
+                settle_statistics(
+                    self.model, image_batches(images, batch, self.device), cfg.stats_share
+                )
+            train = dataclasses.replace(train, freeze_bn=True)
+        train_mode(self.model, train)
+        losses = []
 
         def forward(x: torch.Tensor) -> torch.Tensor:
             return self.model(x)["out"]

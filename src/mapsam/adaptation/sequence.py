@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from mapsam.adaptation.config import AdaptConfig
+from mapsam.adaptation.config import PER_DOMAIN_BN, AdaptConfig
 from mapsam.adaptation.labelling import SceneLabeller, labels_from_run, parallel_labelling
 from mapsam.adaptation.layout import (
     MODEL_FILE,
@@ -53,12 +53,14 @@ from mapsam.segmentation.bn_domains import (
     bn_state,
     domain_rates,
     scene_domain,
+    settle_statistics,
     train_domain_only,
     using_bn,
 )
 from mapsam.segmentation.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from mapsam.segmentation.config import TrainConfig
 from mapsam.segmentation.dataset import LabelledFrame, SegmentationDataset, scene_frames
+from mapsam.segmentation.model import image_batches
 from mapsam.segmentation.train import fit
 
 
@@ -146,7 +148,8 @@ class AdaptRun:
         """Training settings: the recipe's learning rate for per-domain parameters."""
         cfg = self.cfg
         lr = cfg.bn_lr if self.params else cfg.train.lr
-        return dataclasses.replace(cfg.train, freeze_bn=cfg.bn == "frozen", lr=lr)
+        held = cfg.bn in ("frozen", "blend")  # statistics stay as they are while training
+        return dataclasses.replace(cfg.train, freeze_bn=held, lr=lr)
 
     def learning_rates(self) -> dict[str, float]:
         """``--bn-lr`` and, under ``--train-params bn-head``, the decoder head's own rate."""
@@ -170,12 +173,13 @@ def trained_settings(cfg: AdaptConfig) -> dict[str, Any]:
     resumes it. Merging comes after training, so the share is not part of what trains: a run
     at another --merge reuses these checkpoints (copy the run folder) and only scores. The
     scene settings stay flat, as checkpoints held them before adapt.json nested them under
-    ``scene``, so that the checkpoints of earlier runs still resume."""
+    ``scene``, and the statistics share only under --bn blend, so that the checkpoints of
+    earlier runs still resume."""
     settings: dict[str, Any] = {}
     for name, value in to_dict(cfg).items():
         if name == "scene":
             settings.update(value)
-        elif name not in ("merge", "rounds"):
+        elif name not in ("merge", "rounds") and (name != "stats_share" or cfg.bn == "blend"):
             settings[name] = value
     return settings
 
@@ -193,7 +197,7 @@ def adapt_scene(
     start = time.perf_counter()
     domain = scene_domain(scene)
     train_cfg = run.train_config()
-    per_domain = cfg.bn == "domain"
+    per_domain = cfg.bn in PER_DOMAIN_BN
     if per_domain and cfg.mode == "sequential":  # go on from this domain's so far
         apply_bn_state(model, run.domain_bn.get(domain, run.source_bn))
     start_state = {n: v.clone() for n, v in model.state_dict().items()}
@@ -221,6 +225,10 @@ def adapt_scene(
         pool = replay_pool(earlier if cfg.mode == "sequential" else [], run.source_frames,
                            cfg.replay)  # fmt: skip
         dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed)
+        if cfg.bn == "blend":  # the scene's statistics, once, on its full training frames
+            images = [dataset.raw(i)[0] for i in range(len(current))]  # unaugmented
+            batches = image_batches(images, train_cfg.batch_size, device)
+            settle_statistics(model, batches, cfg.stats_share)
         # Independent scenes train as if each came first: same order as adapting it alone.
         order_seed = k if cfg.mode == "sequential" else 0
         plan = mixed_plan(len(current), len(pool), cfg.replay.mix, train_cfg.seed, order_seed)

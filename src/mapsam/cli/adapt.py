@@ -59,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = from_args(AdaptConfig, args).resolved()  # checked before the folder is made
     executor = from_args(ExecutorConfig, args).validate()
-    print(f"recipe {cfg.recipe}: --mode {cfg.mode} --bn {cfg.bn} --train-params "
+    share = f" --stats-share {cfg.stats_share:g}" if cfg.bn == "blend" else ""
+    print(f"recipe {cfg.recipe}: --mode {cfg.mode} --bn {cfg.bn}{share} --train-params "
           f"{cfg.train_params} --merge {cfg.merge:g} --mix {cfg.replay.mix:g} --crop "
           f"{cfg.augment.crop:g} --loss {cfg.train.loss} --rounds {cfg.rounds}",
           flush=True)  # fmt: skip

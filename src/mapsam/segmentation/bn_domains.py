@@ -150,6 +150,45 @@ def bn_layers(model: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
     return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
 
+@torch.no_grad()
+def settle_statistics(model: nn.Module, batches: Iterable[torch.Tensor], share: float) -> None:
+    """Move every batch-norm layer's running statistics ``share`` of the way from the model's
+    own to those of ``batches`` (averaged over all of them, as AdaBN estimates a domain's), in
+    place; the rest of the network is in eval mode meanwhile and every mode is restored after.
+
+    Why (``--bn blend``): the statistics a few small training batches of one room leave behind
+    follow that room's content as much as its look, and estimated on a target alone they were
+    seen to cost a strong source model 17 points; the source's, kept as a prior (as Schneider
+    et al., "Improving robustness against common corruptions by covariate shift adaptation",
+    weigh them), hold what the room's frames cannot show. Held fixed afterwards, training and
+    inference normalise alike."""
+    layers = bn_layers(model)
+    before = [(m.running_mean.clone(), m.running_var.clone(), m.momentum) for m in layers]
+    counts = [m.num_batches_tracked.clone() for m in layers]
+    modes = [m.training for m in model.modules()]
+    model.eval()
+    for m in layers:
+        m.reset_running_stats()
+        m.momentum = None  # a cumulative average: every batch weighs the same
+        m.train()
+    seen, estimated = 0, False
+    try:
+        for x in batches:
+            model(x)
+            seen += 1
+        if not seen:
+            raise InputError("no frames to estimate batch-norm statistics on")
+        estimated = True
+    finally:  # on failure the model's own statistics go back as they were
+        for m, (mean, var, momentum), count in zip(layers, before, counts, strict=True):
+            m.running_mean.copy_(torch.lerp(mean, m.running_mean, share) if estimated else mean)
+            m.running_var.copy_(torch.lerp(var, m.running_var, share) if estimated else var)
+            m.num_batches_tracked.copy_(count)
+            m.momentum = momentum
+        for m, mode in zip(model.modules(), modes, strict=True):
+            m.training = mode
+
+
 @dataclass(frozen=True)
 class BNRouting:
     """Which training frames of a mixed batch another domain's statistics normalise.

@@ -10,6 +10,7 @@ random weights, since torchvision's weights cannot be downloaded here.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -109,3 +110,16 @@ def to_input(rgb: np.ndarray | torch.Tensor, device: torch.device | str = "cpu")
     mean = torch.tensor(IMAGENET_MEAN, device=x.device).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD, device=x.device).view(1, 3, 1, 1)
     return (x - mean) / std
+
+
+def image_batches(
+    images: Sequence[np.ndarray], batch_size: int, device: torch.device | str = "cpu"
+) -> Iterator[torch.Tensor]:
+    """RGB uint8 images (H,W,3, one size) as network-input batches of ``batch_size`` (fewer
+    images: one batch of them all), full batches only: batch norm in train mode cannot take
+    a batch of one, and equal batches weigh alike in a statistics estimate."""
+    size = min(batch_size, len(images))
+    if size < 2:
+        return
+    for s in range(0, len(images) - size + 1, size):
+        yield to_input(np.stack(images[s : s + size]), device)
