@@ -42,7 +42,7 @@ from mapsam.device import pick_device
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_json
-from mapsam.segmentation.bn_domains import SOURCE, settle_statistics
+from mapsam.segmentation.bn_domains import SOURCE, bn_state, settle_statistics, using_bn
 from mapsam.segmentation.checkpoint import load_checkpoint
 from mapsam.segmentation.inference import Labeler
 from mapsam.segmentation.model import image_batches
@@ -96,13 +96,11 @@ def statistics_confidence_change(labeler: Labeler, scene: Scene, frames: Sequenc
     """How the source model's mean confidence on ``frames`` moves when its batch-norm statistics
     are the scene's own, estimated on those frames; the model's own are put back after."""
     model = labeler.model
-    own = {n: b.clone() for n, b in model.named_buffers()}
     before = signals(probabilities(labeler, scene, frames)).confidence
     images = [scene.read_rgb(i) for i in frames]
-    settle_statistics(model, image_batches(images, labeler.batch_size, labeler.device), 1.0)
-    after = signals(probabilities(labeler, scene, frames)).confidence
-    for n, b in model.named_buffers():
-        b.copy_(own[n])
+    with using_bn(model, bn_state(model)):  # the model's own statistics back after the block
+        settle_statistics(model, image_batches(images, labeler.batch_size, labeler.device), 1.0)
+        after = signals(probabilities(labeler, scene, frames)).confidence
     return after - before
 
 

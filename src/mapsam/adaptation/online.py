@@ -173,7 +173,8 @@ class Trainer:
         self.params = train_domain_only(self.model, cfg.train_params)
         if start is not None:  # go on from the domain's set of an earlier run
             apply_bn_state(self.model, start)
-        self.prior = bn_state(self.model)  # what a round's statistics blend from (bn blend)
+        # what each round's statistics blend from, under bn blend
+        self.prior = bn_state(self.model) if cfg.bn == "blend" else None
         rates = domain_rates(self.model, self.params, cfg.bn_lr, cfg.head_lr)
         self.optimizer = make_optimizer(self.model, cfg.train, rates)
         self.rounds = 0
