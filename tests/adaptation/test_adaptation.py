@@ -622,6 +622,10 @@ def test_recipes_set_their_settings_together_and_given_flags_override():
     assert (default.mode, default.bn, default.train_params) == ("independent", "domain", "bn")
     assert (default.merge, default.replay.mix, default.augment.crop) == (1.0, 0.0, 0.5)
     assert (default.train.loss, default.rounds) == ("plain", 1)
+    assert (default.augment.classmix, default.pixel_weight, default.holdout) == (0.5, "none", 0)
+    assert AdaptConfig(recipe="bn-blend").resolved().augment.classmix == 0, "only bn-domain's"
+    mixless = AdaptConfig(augment=dataclasses.replace(AdaptConfig().augment, classmix=0.0))
+    assert mixless.resolved().augment.classmix == 0, "a given --classmix 0 overrides"
     thesis = AdaptConfig(recipe="thesis").resolved()
     assert (thesis.train_params, thesis.merge, thesis.train.loss) == ("all", 0.5, "balanced")
     for name, recipe in RECIPES.items():  # every recipe runs as it is: none refuses itself

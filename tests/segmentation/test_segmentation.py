@@ -225,11 +225,16 @@ def test_augmentation_moves_image_and_labels_together():
     labels[30:, :] = 2
     rgb = nyu40.PALETTE[labels]
     cfg = AugmentConfig(rotate_deg=10, flip=1.0, brightness=0, contrast=0, saturation=0, hue=0)
-    out_rgb, out_labels = augment(
-        torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(labels), cfg, rng
+    quality = torch.from_numpy(np.where(labels == 7, 0.5, 1.0).astype(np.float32))
+    out_rgb, out_labels, out_quality = augment(
+        torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(labels), cfg, rng, quality
     )
     out_rgb, out_labels = out_rgb.permute(1, 2, 0).numpy(), out_labels.numpy()
     assert not np.array_equal(out_labels, labels)
+    # The quality moves with its labels: 0.5 on the table, 1 elsewhere, 0 where nothing is.
+    out_quality = out_quality.numpy()
+    assert np.all(out_quality[out_labels == 7] == 0.5) and np.all(out_quality[out_labels == 0] == 0)
+    assert np.all(out_quality[(out_labels > 0) & (out_labels != 7)] == 1)
     assert (out_labels == 0).any()  # corners the rotation left empty are ignored
     known = out_labels > 0
     match = (np.abs(out_rgb.astype(int) - nyu40.PALETTE[out_labels]).max(-1) <= 2) & known
@@ -245,7 +250,7 @@ def test_crops_keep_image_and_labels_aligned_at_full_scale():
     )
     seen = set()
     for seed in range(8):
-        out_rgb, out_labels = augment(
+        out_rgb, out_labels, _ = augment(
             torch.from_numpy(rgb).permute(2, 0, 1), torch.from_numpy(labels), cfg,
             np.random.default_rng(seed),
         )  # fmt: skip

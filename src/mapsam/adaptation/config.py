@@ -36,6 +36,8 @@ OnlineBN = Literal["blend", "domain"]
 PER_DOMAIN_BN = ("blend", "domain")
 """The batch-norm modes that keep a set per domain beside the source's."""
 TrainedParams = Literal["all", "bn", "bn-head"]
+PixelWeight = Literal["none", "confidence"]
+"""How much each label pixel teaches: equally, or by the map's confidence in it."""
 
 
 def _adapt_train(loss: LossKind | None = None) -> TrainConfig:
@@ -81,14 +83,20 @@ class Recipe:
     crop: float
     loss: LossKind
     summary: str
+    pixel_weight: PixelWeight = "none"
+    classmix: float = 0.0
+    holdout: float = 0.0
+    l2sp: float = 0.0
 
 
 RECIPES: dict[str, Recipe] = {
     "bn-domain": Recipe(
         "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
         "each scene from the source model, only batch norm's scale and shift trained and kept "
-        "per domain, half crops, unweighted loss: the measured best on the mean (+3.8 in one "
-        "round over fifteen scenes of five seeds, nothing lost on the source)",
+        "per domain, half crops, unweighted loss, half the frames ClassMixed with another of "
+        "the scene: the measured best (ClassMix added +2 to +3 on every scene measured; "
+        "nothing lost on the source)",
+        classmix=0.5,
     ),
     "bn-blend": Recipe(
         "independent", "blend", "bn", 1.0, 0.0, 0.5, "plain",
@@ -114,7 +122,10 @@ RECIPES: dict[str, Recipe] = {
     ),
 }  # fmt: skip
 DEFAULT_RECIPE = "bn-domain"
-RECIPE_FIELDS = ("mode", "bn", "train_params", "merge", "mix", "crop", "loss")
+RECIPE_FIELDS = (
+    "mode", "bn", "train_params", "merge", "mix", "crop", "loss", "pixel_weight", "classmix",
+    "holdout", "l2sp",
+)  # fmt: skip
 """The settings a recipe sets; a flag given for one of them overrides the recipe's."""
 
 
@@ -167,6 +178,44 @@ class AdaptConfig:
     )
     bn_lr: float = option(BN_LR, BN_LR_HELP)
     head_lr: float = option(HEAD_LR, HEAD_LR_HELP)
+    l2sp: float | None = option(
+        None,
+        "L2-SP: weight of the pull of the per-domain weights other than batch norm's (the "
+        "decoder head under --train-params bn-head) towards the source's, sum of squared "
+        "differences (0 = off); default: the recipe's",
+    )
+    pixel_weight: PixelWeight | None = option(
+        None,
+        "how much each label pixel teaches: none = all alike; confidence = its loss scaled by "
+        "the map's confidence in the pixel's class (the rendered posterior; a pixel SAM "
+        "relabelled takes --relabelled-weight), so pixels the map is unsure of teach less; "
+        "default: the recipe's",
+    )
+    relabelled_weight: float = option(
+        1.0, "under --pixel-weight confidence: the weight of a pixel refinement relabelled"
+    )
+    holdout: float | None = option(
+        None,
+        "share of a scene's labelled training frames held out (the last ones, a gap of "
+        "--holdout-gap frames before them) to choose, without GT, the epoch the scene keeps: "
+        "the one whose network agrees best with the held-out labels beyond chance (0 = train "
+        "on all, keep the last epoch); default: the recipe's",
+    )
+    fallback: bool = option(
+        False,
+        "under --holdout: keep the network the scene started from unless an epoch agrees "
+        "better with the held-out labels by --select-margin. Measured to keep the start on "
+        "scenes that gain: the labels were made from the starting network's own predictions, "
+        "so it agrees with them more than any network trained on them",
+    )
+    holdout_gap: int = option(
+        2, "labelled frames left out between the training and the held-out frames"
+    )
+    select_margin: float = option(
+        0.5,
+        "under --fallback: mIoU points beyond chance by which an epoch must agree better with "
+        "the held-out labels than the starting network to be kept",
+    )
     merge: float | None = option(
         None,
         "share of the way from a scene's starting weights to its trained ones that the adapted "
@@ -193,7 +242,9 @@ class AdaptConfig:
     )
     scene: SceneConfig = field(default_factory=SceneConfig)
     train: TrainConfig = field(default_factory=_adapt_train)
-    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(crop=None))
+    augment: AugmentConfig = field(
+        default_factory=lambda: AugmentConfig(crop=None, classmix=None)  # the recipe's
+    )
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
     def given(self) -> dict[str, object]:
@@ -201,7 +252,8 @@ class AdaptConfig:
         values = {
             "mode": self.mode, "bn": self.bn, "train_params": self.train_params,
             "merge": self.merge, "mix": self.replay.mix, "crop": self.augment.crop,
-            "loss": self.train.loss,
+            "loss": self.train.loss, "pixel_weight": self.pixel_weight,
+            "classmix": self.augment.classmix, "holdout": self.holdout, "l2sp": self.l2sp,
         }  # fmt: skip
         return {k: v for k, v in values.items() if v is not None}
 
@@ -250,14 +302,30 @@ class AdaptConfig:
             )
         if self.rounds < 1:
             raise InputError(f"--rounds {self.rounds}: must be >= 1")
+        if not 0 <= value["holdout"] < 1 or self.holdout_gap < 0:
+            raise InputError(
+                f"{describe('holdout')}, --holdout-gap {self.holdout_gap}: need a share in "
+                "[0, 1) and a gap >= 0"
+            )
+        if not 0 <= value["classmix"] <= 1:
+            raise InputError(f"{describe('classmix')}: the share must be in [0, 1]")
+        if value["l2sp"] < 0 or self.relabelled_weight < 0:
+            raise InputError(
+                f"{describe('l2sp')}, --relabelled-weight {self.relabelled_weight:g}: must be >= 0"
+            )
         return dataclasses.replace(
             self,
             mode=value["mode"],
             bn=value["bn"],
             train_params=value["train_params"],
             merge=value["merge"],
+            pixel_weight=value["pixel_weight"],
+            holdout=value["holdout"],
+            l2sp=value["l2sp"],
             replay=replay,
-            augment=dataclasses.replace(self.augment, crop=value["crop"]),
+            augment=dataclasses.replace(
+                self.augment, crop=value["crop"], classmix=value["classmix"]
+            ),
             train=dataclasses.replace(self.train, loss=value["loss"]),
         )
 

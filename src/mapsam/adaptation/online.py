@@ -44,7 +44,7 @@ from mapsam.segmentation.bn_domains import (
     settle_statistics,
     train_domain_only,
 )
-from mapsam.segmentation.dataset import training_pair
+from mapsam.segmentation.dataset import augmented, class_mixed, network_pair
 from mapsam.segmentation.inference import Labeler
 from mapsam.segmentation.model import image_batches
 from mapsam.segmentation.train import class_weights, make_optimizer, train_mode, train_step
@@ -213,7 +213,10 @@ class Trainer:
 
         for _ in range(cfg.round_steps):
             picks = rng.choice(len(samples), batch, replace=len(samples) < batch)
-            pairs = [training_pair(*samples[int(i)], cfg.augment, rng) for i in picks]
+            pairs = [network_pair(*class_mixed(augmented(samples[int(i)], cfg.augment, rng),
+                                               int(i), len(samples), samples.__getitem__,
+                                               cfg.augment, rng))
+                     for i in picks]  # fmt: skip
             x = torch.stack([p[0] for p in pairs]).to(self.device)
             y = torch.stack([p[1] for p in pairs]).to(self.device)
             loss = train_step(forward, self.optimizer, x, y, weights)

@@ -36,6 +36,14 @@ def score(
         return 100 * evaluate(Labeler(model, device, batch_size=4), samples).miou
 
 
+def agreement(model: nn.Module, samples: Sequence[LabelledFrame], device: torch.device) -> float:
+    """mIoU (%) of the model's labels against the samples' labels (training labels, no GT)
+    beyond chance (:attr:`ConfusionMatrix.miou_beyond_chance`): how far a network agrees with
+    labels it was not trained on, where plain mIoU rises for a network that merely spreads its
+    guesses over more classes."""
+    return 100 * evaluate(Labeler(model, device, batch_size=4), samples).miou_beyond_chance
+
+
 @dataclass
 class TeacherTally:
     """Training labels against GT, beside the network on the same pixels of the same frames.

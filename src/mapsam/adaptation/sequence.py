@@ -6,7 +6,10 @@ scene's labels (pseudo or refined, never GT), train on the frames before its val
 keep the trained or merged network and the domain's own parameters, score it against GT on the
 validation frames (the last 20% of its valid frames, which the evaluation protocol keeps out of
 the pseudo-label study), and, for ``--rounds`` > 1, label the scene again through the pipeline
-with the network just adapted and train again from the scene's start on those labels. Each
+with the network just adapted and train again from the scene's start on those labels. With
+``--holdout``, the last labelled training frames are kept out of training and choose, without
+GT, the epoch a scene keeps (with ``--fallback``, or the network it started from when training
+does not make it agree better with those labels; ``kept`` in the record). Each
 training writes its checkpoint as it goes, so a killed run resumes where it stopped and ends
 with the same weights.
 """
@@ -18,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +29,7 @@ import torch
 from torch import nn
 
 from mapsam.adaptation.config import PER_DOMAIN_BN, AdaptConfig
+from mapsam.adaptation.label_quality import confidence_quality
 from mapsam.adaptation.labelling import SceneLabeller, labels_from_run, parallel_labelling
 from mapsam.adaptation.layout import (
     MODEL_FILE,
@@ -33,7 +38,7 @@ from mapsam.adaptation.layout import (
     checkpoint_path,
     round_model_path,
 )
-from mapsam.adaptation.record import score, score_teacher, summarize
+from mapsam.adaptation.record import agreement, score, score_teacher, summarize
 from mapsam.adaptation.replay import mixed_plan, replay_pool
 from mapsam.adaptation.weight_merge import merge_state
 from mapsam.config import to_dict
@@ -51,6 +56,7 @@ from mapsam.segmentation.bn_domains import (
     BNState,
     apply_bn_state,
     bn_state,
+    domain_parameters,
     domain_rates,
     scene_domain,
     settle_statistics,
@@ -61,7 +67,7 @@ from mapsam.segmentation.checkpoint import Checkpoint, load_checkpoint, save_che
 from mapsam.segmentation.config import TrainConfig
 from mapsam.segmentation.dataset import LabelledFrame, SegmentationDataset, scene_frames
 from mapsam.segmentation.model import image_batches
-from mapsam.segmentation.train import fit
+from mapsam.segmentation.train import Selection, fit, l2_sp, selected_epoch
 
 
 @dataclass
@@ -84,6 +90,16 @@ def split_scene(scene: Scene, label_dir: Path) -> SceneSplit:
         val, region = [], split_valid(sel.frames)[0]
     train = [i for i in region if label_path(label_dir, i).is_file()]
     return SceneSplit(scene, train, val)
+
+
+def hold_out(train: list[int], share: float, gap: int) -> tuple[list[int], list[int]]:
+    """The training frames to train on and those held out to choose by: the last ``share``
+    of them (nearest the validation part, and apart from the rest in time, so in view),
+    with ``gap`` frames between the two left out, since neighbouring frames see alike."""
+    held = round(len(train) * share)
+    if held == 0:
+        return train, []
+    return train[: max(0, len(train) - held - gap)], train[len(train) - held :]
 
 
 def recorded_scenes(given: Sequence[str | Path] | None, record: dict, key: str) -> list[Path]:
@@ -155,6 +171,16 @@ class AdaptRun:
         """``--bn-lr`` and, under ``--train-params bn-head``, the decoder head's own rate."""
         return domain_rates(self.model, self.params, self.cfg.bn_lr, self.cfg.head_lr)
 
+    def penalty(self) -> Callable[[], torch.Tensor] | None:
+        """``--l2sp``'s pull of the trained weights other than batch norm's towards the
+        source's (batch norm's scale and shift are per domain and few: left free)."""
+        if not self.cfg.l2sp:
+            return None
+        bn = set(domain_parameters(self.model, "bn"))
+        trained = self.params or [n for n, p in self.model.named_parameters() if p.requires_grad]
+        names = [n for n in trained if n not in bn]
+        return l2_sp(self.model, names, self.source_weights, self.cfg.l2sp) if names else None
+
     def labels_for(self, k: int, scene: Scene, weights: Path, round_: int) -> Path:
         """Scene ``k``'s label folder for round ``round_``: the first from ``--labels-from`` or
         the pipeline with the network as it stands; later ones by the pipeline, with the
@@ -173,15 +199,48 @@ def trained_settings(cfg: AdaptConfig) -> dict[str, Any]:
     resumes it. Merging comes after training, so the share is not part of what trains: a run
     at another --merge reuses these checkpoints (copy the run folder) and only scores. The
     scene settings stay flat, as checkpoints held them before adapt.json nested them under
-    ``scene``, and the statistics share only under --bn blend, so that the checkpoints of
-    earlier runs still resume."""
+    ``scene``, and settings that change nothing (:func:`unused_settings`) are left out, so
+    that the checkpoints of earlier runs still resume."""
     settings: dict[str, Any] = {}
     for name, value in to_dict(cfg).items():
         if name == "scene":
             settings.update(value)
-        elif name not in ("merge", "rounds") and (name != "stats_share" or cfg.bn == "blend"):
+        elif name not in ("merge", "rounds", *unused_settings(cfg)):
             settings[name] = value
+    if not cfg.augment.classmix:
+        del settings["augment"]["classmix"]
     return settings
+
+
+def unused_settings(cfg: AdaptConfig) -> list[str]:
+    """Settings that change nothing under ``cfg`` (the statistics share but under --bn blend,
+    the hold-out's gap and margin without a hold-out, ...): left out of the checkpoints'
+    record, so that the checkpoints of runs made before they existed still resume."""
+    unused = [] if cfg.bn == "blend" else ["stats_share"]
+    if not cfg.holdout:
+        unused += ["holdout", "holdout_gap", "fallback", "select_margin"]
+    elif not cfg.fallback:
+        unused += ["select_margin"]
+    if cfg.pixel_weight == "none":
+        unused += ["pixel_weight", "relabelled_weight"]
+    return unused + ([] if cfg.l2sp else ["l2sp"])
+
+
+def chosen(history: Sequence[dict[str, Any]], held_frames: int) -> dict[str, Any]:
+    """What a scene's training kept and why, for its record: ``kept`` is ``adapted`` (the last
+    epoch, or the one agreeing best with the held-out labels) or ``start`` (no epoch agreed
+    better than the network training started from: the scene keeps that network)."""
+    epoch = selected_epoch(history)
+    if epoch is None:
+        return {"kept": "adapted", "held_out_frames": 0}
+    scores = [h["select_score"] for h in history]
+    return {
+        "kept": "start" if epoch == 0 else "adapted",
+        "held_out_frames": held_frames,
+        "selected_epoch": epoch,
+        "held_out_agreement": scores,
+        "held_out_agreement_start": history[0].get("select_start"),
+    }
 
 
 def adapt_scene(
@@ -214,17 +273,23 @@ def adapt_scene(
         else:
             label_dir = run.labels_for(k, scene, weights, r)
         split = split_scene(scene, label_dir)
-        if len(split.train) < train_cfg.batch_size:
+        trained_ids, held_ids = hold_out(split.train, cfg.holdout, cfg.holdout_gap)
+        if len(trained_ids) < train_cfg.batch_size:
             raise InputError(
-                f"{scene.root}: {len(split.train)} labelled training frames in {label_dir} "
-                f"(frames before the validation part); adapting needs at least "
-                f"{train_cfg.batch_size} (the batch size)"
+                f"{scene.root}: {len(trained_ids)} labelled training frames in {label_dir} "
+                f"(frames before the validation part, {len(held_ids)} more held out); adapting "
+                f"needs at least {train_cfg.batch_size} (the batch size)"
             )
-        current = scene_frames(scene, split.train, label_dir)
+        current = scene_frames(scene, trained_ids, label_dir)
+        held = scene_frames(scene, held_ids, label_dir)
         teacher = score_teacher(model, current, device)  # the network as this round starts
         pool = replay_pool(earlier if cfg.mode == "sequential" else [], run.source_frames,
                            cfg.replay)  # fmt: skip
-        dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed)
+        quality = None
+        if cfg.pixel_weight == "confidence":
+            quality = confidence_quality(label_dir, cfg.relabelled_weight)
+        dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed,
+                                      quality=quality, mix_pool=len(current))  # fmt: skip
         if cfg.bn == "blend":  # the scene's statistics, once, on its full training frames
             images = [dataset.raw(i)[0] for i in range(len(current))]  # unaugmented
             batches = image_batches(images, train_cfg.batch_size, device)
@@ -248,10 +313,16 @@ def adapt_scene(
         if per_domain and pool:  # replay frames keep their own domain's statistics
             stored = {SOURCE: run.source_bn, **run.domain_bn}
             routing = replay_routing(len(current), pool, set(run.source_frames), domain, stored)
+        selection = None
+        if held:  # choose by agreement with the held-out labels (GT-free)
+            selection = Selection(partial(agreement, samples=held, device=device),
+                                  cfg.select_margin, cfg.fallback)  # fmt: skip
         result = fit(model, dataset, train_cfg, run.ckpt.backbone, target, plan=plan,
                      run_config=run_record, routing=routing,
-                     learning_rates=run.learning_rates())  # fmt: skip
+                     learning_rates=run.learning_rates(), penalty=run.penalty(),
+                     selection=selection)  # fmt: skip
         seconds += sum(h["train_seconds"] for h in result.history)
+        choice = chosen(result.history, len(held))
         trained = None
         if cfg.merge < 1:  # score the trained end too, then keep the network part of the way
             trained = {"after": score(model, val, device)}
@@ -275,6 +346,7 @@ def adapt_scene(
             "loss": [h["loss"] for h in result.history],
             "checkpoint": str(target.relative_to(run.root)),
             "trained": trained,
+            **choice,
         })  # fmt: skip
         if r + 1 < cfg.rounds:  # the kept network's file keys the next round's labels
             weights = save_model(round_model_path(run.root, k, scene.name, r), model,
@@ -299,6 +371,7 @@ def adapt_scene(
         "checkpoint": last["checkpoint"],
         "merge": cfg.merge,
         "trained": last["trained"],
+        "kept": last["kept"],
         "rounds": rounds,
     }
     if cfg.mode == "independent":  # each scene's model is its own: score and keep it here

@@ -47,6 +47,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
+def kept_line(r: dict) -> str:
+    """What the GT-free choice kept for a round, and why, as the console says it."""
+    start, scores = r["held_out_agreement_start"], r["held_out_agreement"]
+    best = max(scores)
+    agreed = (f"agreement with the {r['held_out_frames']} held-out frames' labels beyond chance: "
+              f"{start:.1f} at the start, best {best:.1f}")  # fmt: skip
+    if r["kept"] == "start":
+        return f"kept the network it started from ({agreed}; no epoch better by the margin)"
+    return f"kept epoch {r['selected_epoch']} of {len(scores)} ({agreed})"
+
+
 def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.config import AdaptConfig
     from mapsam.adaptation.layout import ADAPT_KIND, FIGURE_FILE, RECORD_FILE, TABLE_FILE
@@ -62,8 +73,9 @@ def run(args: argparse.Namespace) -> int:
     share = f" --stats-share {cfg.stats_share:g}" if cfg.bn == "blend" else ""
     print(f"recipe {cfg.recipe}: --mode {cfg.mode} --bn {cfg.bn}{share} --train-params "
           f"{cfg.train_params} --merge {cfg.merge:g} --mix {cfg.replay.mix:g} --crop "
-          f"{cfg.augment.crop:g} --loss {cfg.train.loss} --rounds {cfg.rounds}",
-          flush=True)  # fmt: skip
+          f"{cfg.augment.crop:g} --loss {cfg.train.loss} --pixel-weight {cfg.pixel_weight} "
+          f"--classmix {cfg.augment.classmix:g} --holdout {cfg.holdout:g} --l2sp {cfg.l2sp:g} "
+          f"--rounds {cfg.rounds}", flush=True)  # fmt: skip
 
     def report(step: dict) -> None:
         before = step["before"]
@@ -83,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
                 f"replay, {scores}",
                 flush=True,
             )
+            if r["held_out_frames"]:
+                print(f"{step['scene']}{named}: {kept_line(r)}", flush=True)
         print(f"{step['scene']}: trained {step['train_seconds']:.0f} s", flush=True)
 
     out = Path(args.out)

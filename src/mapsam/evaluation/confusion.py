@@ -95,6 +95,22 @@ class ConfusionMatrix:
         return float(np.trace(m[1:, 1:]) / total) if total else float("nan")
 
     @property
+    def miou_beyond_chance(self) -> float:
+        """mIoU minus the mIoU that a prediction unrelated to the GT but with the same class
+        shares would get: agreement beyond what the marginals give. A prediction that spreads
+        its guesses over more classes gains plain mIoU against labels that tell it nothing,
+        not this; NaN when no GT pixel is counted."""
+        m = self.counted.astype(np.float64)
+        total = m[1:].sum()
+        present = self.present
+        if not total or not present.any():
+            return float("nan")
+        truth, predicted = m.sum(1), m[1:].sum(0)
+        tp = truth * predicted / total
+        chance = tp[present] / (truth + predicted - tp)[present]
+        return self.miou - float(np.mean(chance))
+
+    @property
     def class_accuracy(self) -> np.ndarray:
         """Recall per id (length 41); NaN for classes absent from the counted GT."""
         m = self.counted

@@ -110,6 +110,11 @@ class AugmentConfig:
         "train on random crops of this share of width and height (1 = whole frames); "
         "0.5 makes steps ~4x cheaper on a CPU while objects keep their size in pixels",
     )
+    classmix: float = option(
+        0.0,
+        "share of training frames mixed with another frame of the set by ClassMix (half of "
+        "its classes pasted over, labels carried along; 0 = off)",
+    )
 
 
 LossKind = Literal["balanced", "plain"]

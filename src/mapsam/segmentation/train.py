@@ -11,6 +11,7 @@ the history are written beside it as JSON. :func:`train_source` is ``mapsam trai
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager
@@ -51,6 +52,21 @@ Plan = Callable[[int], Sequence[int]]
 """epoch -> the dataset indices to visit in that epoch, in order."""
 Evaluator = Callable[[nn.Module], ConfusionMatrix]
 """model -> its confusion matrix on some frames, recorded per epoch as ``<name>_miou``."""
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Keep the weights of the epoch that scores best (early stopping), or, with
+    ``include_start``, those training started from unless an epoch beats them.
+
+    ``score`` is asked after every epoch (and of the starting weights); an epoch replaces the
+    best so far only when it scores above it, and the start counts ``margin`` above its score,
+    so training must beat it by that much to be kept. The best weights ride in the
+    checkpoint's resume state, so a killed run ends with the same choice."""
+
+    score: Callable[[nn.Module], float]
+    margin: float = 0.0
+    include_start: bool = True
 
 
 @dataclass
@@ -132,10 +148,15 @@ def train_step(
     targets: torch.Tensor,
     weights: torch.Tensor | None,
     parts: Sequence[tuple[list[int], Callable[[], AbstractContextManager]]] | None = None,
+    quality: torch.Tensor | None = None,
+    penalty: Callable[[], torch.Tensor] | None = None,
 ) -> float | None:
     """One optimizer step of (weighted) cross entropy, unknown pixels ignored, on logits
     upsampled to the targets; None, and no step, when no pixel of the batch is labelled.
 
+    ``quality`` (N,H,W) scales each pixel's loss (the mean still over the labelled pixels, so
+    that a frame of doubtful labels teaches less, as DACS / DAFormer weigh pseudo-labels);
+    ``penalty`` adds a regulariser (e.g. L2-SP) to the step, not to the loss returned.
     ``parts`` forwards the batch in groups, each inside its own context (how
     :class:`mapsam.segmentation.bn_domains.BNRouting` normalises replay frames by their own
     domain's statistics); the loss is still the whole batch's mean."""
@@ -143,13 +164,27 @@ def train_step(
     if not valid.any():
         return None
     optimizer.zero_grad(set_to_none=True)
+    norm = weights[targets[valid]].sum() if weights is not None else valid.sum()
+
+    def summed(out: torch.Tensor, target: torch.Tensor, q: torch.Tensor | None) -> torch.Tensor:
+        if q is None:
+            return F.cross_entropy(
+                out, target, weight=weights, ignore_index=IGNORE_INDEX, reduction="sum"
+            )
+        pixel = F.cross_entropy(
+            out, target, weight=weights, ignore_index=IGNORE_INDEX, reduction="none"
+        )
+        return (pixel * q).sum()
+
     if parts is None:
         out = upsample(forward(inputs), targets.shape[-2:])
-        loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
-        loss.backward()
+        if quality is None:
+            loss = F.cross_entropy(out, targets, weight=weights, ignore_index=IGNORE_INDEX)
+        else:
+            loss = summed(out, targets, quality) / norm
+        (loss + penalty() if penalty is not None else loss).backward()
         optimizer.step()
         return loss.item()
-    norm = weights[targets[valid]].sum() if weights is not None else valid.sum()
     total = 0.0
     for positions, context in parts:
         part = targets[positions]
@@ -157,13 +192,25 @@ def train_step(
             continue
         with context():  # backward inside: the context's statistics are autograd's inputs
             out = upsample(forward(inputs[positions]), part.shape[-2:])
-            loss = F.cross_entropy(
-                out, part, weight=weights, ignore_index=IGNORE_INDEX, reduction="sum"
-            )
+            loss = summed(out, part, quality[positions] if quality is not None else None)
             (loss / norm).backward()
         total += loss.item() / float(norm)
+    if penalty is not None:
+        penalty().backward()
     optimizer.step()
     return total
+
+
+def l2_sp(
+    model: nn.Module, names: Sequence[str], reference: Mapping[str, torch.Tensor], weight: float
+) -> Callable[[], torch.Tensor]:
+    """L2-SP (Li et al., "Explicit Inductive Bias for Transfer Learning with Convolutional
+    Networks"): ``weight`` times the squared distance of the parameters ``names`` from their
+    ``reference`` values, so that fine-tuning on a few hundred noisy frames stays near what
+    the source learnt, where plain weight decay would pull towards zero."""
+    held = dict(model.named_parameters())
+    pairs = [(held[n], reference[n].detach().to(held[n].device)) for n in names]
+    return lambda: weight * sum(((p - ref) ** 2).sum() for p, ref in pairs)
 
 
 def summary_path(checkpoint: Path) -> Path:
@@ -186,6 +233,8 @@ def fit(
     evaluators: dict[str, Evaluator] | None = None,
     routing: BNRouting | None = None,
     learning_rates: Mapping[str, float] | None = None,
+    penalty: Callable[[], torch.Tensor] | None = None,
+    selection: Selection | None = None,
 ) -> TrainResult:
     """Train ``model`` in place for ``cfg.epochs``, checkpointing after every epoch.
 
@@ -201,6 +250,10 @@ def fit(
     (e.g. ``train``) beside ``val``, the network on ``val_samples``. ``routing`` normalises
     the frames it names by other domains' batch-norm statistics (see :class:`BNRouting`);
     ``learning_rates`` gives named parameters their own rate (see :func:`make_optimizer`).
+    A dataset of (image, target, quality) weighs each pixel's loss by its quality; ``penalty``
+    regularises every step (see :func:`train_step`). ``selection`` ends the model on the best
+    epoch's weights, or the start's (see :class:`Selection`); the history then holds each
+    epoch's ``select_score`` and the result's ``selected_epoch`` the one kept (0 = the start).
     """
     if cfg.batch_size < 2:
         raise InputError(f"batch size {cfg.batch_size}: needs >= 2 (batch norm in the ASPP head)")
@@ -235,6 +288,7 @@ def fit(
         )
     history: list[dict[str, Any]] = []
     start_epoch = 0
+    best: dict[str, Any] | None = None
     if ckpt_path is not None and ckpt_path.exists():
         saved = read_file(ckpt_path)
         if _comparable(saved.get("config", {})) != _comparable(record):
@@ -250,6 +304,12 @@ def fit(
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         history, start_epoch = list(state["history"]), int(state["epoch"])
+        best = state.get("best")
+    start_score = None
+    if selection is not None and best is None:  # the start, handicapped by the margin
+        start_score = selection.score(model)
+        floor = start_score + selection.margin if selection.include_start else -math.inf
+        best = _snapshot(model, 0, floor)
 
     weights = None
     if cfg.loss == "balanced":
@@ -263,13 +323,13 @@ def fit(
         train_mode(model, cfg)
         losses = []
         desc = f"train epoch {epoch + 1}/{cfg.epochs}"
-        for indices, (images, targets) in zip(
+        for indices, (images, targets, *quality) in zip(
             batches, progress(loader, desc, total=len(loader), unit="step"), strict=True
         ):
             parts = routing.parts(model, indices) if routing is not None else None
-            loss = train_step(
-                forward, optimizer, images.to(device), targets.to(device), weights, parts
-            )
+            x, y = images.to(device), targets.to(device)
+            q = quality[0].to(device) if quality else None
+            loss = train_step(forward, optimizer, x, y, weights, parts, q, penalty)
             scheduler.step()
             if loss is not None:
                 losses.append(loss)
@@ -285,6 +345,17 @@ def fit(
             entry[f"{name}_miou"] = summary["miou"]
             if name == "val":
                 validation = summary
+        done = epoch + 1 == cfg.epochs
+        if selection is not None and best is not None:
+            if start_score is not None and epoch == 0:
+                entry["select_start"] = start_score
+            entry["select_score"] = selection.score(model)
+            first = best["epoch"] == 0 and not selection.include_start  # even if NaN
+            if first or entry["select_score"] > best["score"]:
+                best = _snapshot(model, epoch + 1, entry["select_score"])
+            if done:  # the kept epoch's weights are what this training leaves
+                model.load_state_dict(best["state"])
+                entry["selected_epoch"] = best["epoch"]
         entry["seconds"] = time.perf_counter() - start
         history.append(entry)
         if ckpt_path is not None:
@@ -294,9 +365,9 @@ def fit(
                 "scheduler": scheduler.state_dict(),
                 "torch_rng": torch.get_rng_state(),
                 "history": history,
+                "best": best,
             }
             metrics = {"history": history, "validation": validation}
-            done = epoch + 1 == cfg.epochs
             save_checkpoint(
                 ckpt_path,
                 model,
@@ -310,6 +381,16 @@ def fit(
         if on_epoch is not None:
             on_epoch(entry)
     return TrainResult(model, history, validation, resumed_from=start_epoch)
+
+
+def _snapshot(model: nn.Module, epoch: int, score: float) -> dict[str, Any]:
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    return {"epoch": epoch, "score": score, "state": state}
+
+
+def selected_epoch(history: Sequence[dict[str, Any]]) -> int | None:
+    """The epoch whose weights a :class:`Selection` kept (0 = the start); None without one."""
+    return history[-1].get("selected_epoch") if history else None
 
 
 def _finished(saved: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any] | None]:
