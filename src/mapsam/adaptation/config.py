@@ -94,8 +94,8 @@ RECIPES: dict[str, Recipe] = {
         "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
         "each scene from the source model, only batch norm's scale and shift trained and kept "
         "per domain, half crops, unweighted loss, half the frames ClassMixed with another of "
-        "the scene: the measured best (ClassMix added +2 to +3 on every scene measured; "
-        "nothing lost on the source)",
+        "the scene: the measured best (ClassMix: +9.9 against +8.1 on the mean of nine unseen "
+        "scenes, more on eight; nothing lost on the source)",
         classmix=0.5,
     ),
     "bn-blend": Recipe(
