@@ -105,6 +105,15 @@ def test_class_mixed_draws_nothing_when_off_and_mixes_another_frame_when_on():
         assert set(np.unique(labels.numpy())) in ({2}, {3}), "the whole other frame, never itself"
 
 
+def test_a_classmix_share_outside_0_1_is_refused_before_training():
+    from mapsam.adaptation.config import OnlineConfig
+
+    with pytest.raises(InputError, match=r"--classmix 2"):
+        OnlineConfig(augment=AugmentConfig(classmix=2.0)).validate()
+    with pytest.raises(InputError, match=r"--classmix 1.5 \(given\)"):
+        AdaptConfig(augment=AugmentConfig(crop=None, classmix=1.5)).resolved()
+
+
 def test_hold_out_takes_the_last_frames_with_a_gap():
     frames = list(range(0, 40, 2))
     train, held = hold_out(frames, 0.25, 2)

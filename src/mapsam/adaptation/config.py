@@ -383,6 +383,8 @@ class OnlineConfig:
         bad = [f"{k} {v}" for k, v in periods.items() if v < 1]
         if bad:
             raise InputError(f"{', '.join(bad)}: must be >= 1")
+        if not 0 <= self.augment.classmix <= 1:
+            raise InputError(f"--classmix {self.augment.classmix:g}: the share must be in [0, 1]")
         if self.train_params not in get_args(TrainedParams):
             raise InputError(
                 f"train_params {self.train_params!r}: one of {', '.join(get_args(TrainedParams))}"
