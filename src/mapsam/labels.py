@@ -67,6 +67,24 @@ def colorize(labels: np.ndarray) -> np.ndarray:
     return PALETTE[check_label_image(labels)]
 
 
+def legend(ids, width: int) -> np.ndarray:
+    """A white RGB strip ``width`` wide naming each NYU40 id in ``ids`` beside its colour, so
+    that a label picture can be read without the palette (unknown, id 0, shown as black)."""
+    import cv2
+
+    ids = sorted({int(i) for i in ids})
+    per_row = max(1, width // 150)
+    cell_w, cell_h = width // per_row, 20
+    img = np.full((max(1, -(-len(ids) // per_row)) * cell_h + 6, width, 3), 255, np.uint8)
+    for k, c in enumerate(ids):
+        x, y = (k % per_row) * cell_w + 6, (k // per_row) * cell_h + 4
+        cv2.rectangle(img, (x, y), (x + 14, y + 14), PALETTE[c].tolist(), -1)
+        cv2.rectangle(img, (x, y), (x + 14, y + 14), (120, 120, 120), 1)
+        at = (x + 20, y + 12)
+        cv2.putText(img, NAMES[c], at, cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
 def class_to_channel(labels: np.ndarray) -> np.ndarray:
     """NYU40 ids -> network channel indices (id - 1); unknown becomes -1."""
     return labels.astype(np.int64) - 1

@@ -16,10 +16,15 @@ import numpy as np
 import torch
 
 from mapsam import labels as nyu40
+from mapsam.errors import InputError
 from mapsam.io import atomic_path
 from mapsam.mapping.blocks import BlockGrid
 from mapsam.mapping.semantics import MeasurementModel
 
+PLY_VERTEX = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+              ("blue", "u1"), ("label", "u1")]  # fmt: skip
+PLY_FACE = [("n", "u1"), ("v", "<i4", (3,))]
+_PLY_TYPE = {"<f4": "float", "|u1": "uchar"}
 CHUNK_BLOCKS = 8
 """Blocks per chunk edge: 8 blocks of 8 voxels make a 65^3 sample grid (1 MiB of float32)."""
 
@@ -34,6 +39,8 @@ class Mesh:
     """(F, 3) int32 vertex indices, counter-clockwise seen from the free side."""
     labels: np.ndarray
     """(V,) uint8 NYU40 ids."""
+    confidence: np.ndarray | None = None
+    """(V,) float32 posterior of each vertex's label in [0, 1] (None when not known)."""
 
     @property
     def colors(self) -> np.ndarray:
@@ -41,17 +48,17 @@ class Mesh:
         return nyu40.PALETTE[self.labels]
 
     def write_ply(self, path: str | Path) -> None:
-        """Binary PLY with per-vertex colour and label (trimesh, Open3D, MeshLab read it)."""
-        vertex = np.empty(
-            len(self.vertices),
-            dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
-                   ("blue", "u1"), ("label", "u1")],
-        )  # fmt: skip
+        """Binary PLY with per-vertex colour, label and confidence (0-255) when known (trimesh,
+        Open3D, MeshLab read it)."""
+        extra = [] if self.confidence is None else [("confidence", "u1")]
+        vertex = np.empty(len(self.vertices), dtype=PLY_VERTEX + extra)
         vertex["x"], vertex["y"], vertex["z"] = self.vertices.T
         colors = self.colors
         vertex["red"], vertex["green"], vertex["blue"] = colors.T
         vertex["label"] = self.labels
-        face = np.empty(len(self.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+        if self.confidence is not None:
+            vertex["confidence"] = np.round(np.clip(self.confidence, 0, 1) * 255)
+        face = np.empty(len(self.faces), dtype=PLY_FACE)
         face["n"] = 3
         face["v"] = self.faces
         header = "\n".join(
@@ -60,8 +67,7 @@ class Mesh:
                 "format binary_little_endian 1.0",
                 "comment mapsam semantic TSDF mesh, NYU40 vertex colours and labels",
                 f"element vertex {len(vertex)}",
-                *(f"property float {c}" for c in "xyz"),
-                *(f"property uchar {c}" for c in ("red", "green", "blue", "label")),
+                *(f"property {_PLY_TYPE[vertex.dtype[n].str]} {n}" for n in vertex.dtype.names),
                 f"element face {len(face)}",
                 "property list uchar int vertex_indices",
                 "end_header",
@@ -71,6 +77,37 @@ class Mesh:
             f.write(header.encode("ascii") + b"\n")
             f.write(vertex.tobytes())
             f.write(face.tobytes())
+
+    @classmethod
+    def read_ply(cls, path: str | Path) -> Mesh:
+        """A mesh ``write_ply`` wrote (with or without confidence); InputError on anything
+        else, naming the file."""
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except OSError as e:
+            raise InputError(f"{path}: cannot read the mesh ({e.strerror})") from e
+        end = data.find(b"end_header\n")
+        lines = data[: max(end, 0)].decode("ascii", "replace").splitlines()
+        try:
+            counts = {ln.split()[1]: int(ln.split()[2]) for ln in lines if ln.startswith("element")}
+            names = [ln.split()[-1] for ln in lines if ln.startswith("property ")]
+            names = names[: names.index("vertex_indices")]
+            dtype = PLY_VERTEX + ([("confidence", "u1")] if "confidence" in names else [])
+            if (
+                end < 0
+                or lines[1] != "format binary_little_endian 1.0"
+                or ([n for n, _ in dtype] != names)
+            ):
+                raise ValueError("not a mesh mapsam wrote")
+            start = end + len(b"end_header\n")
+            vertex = np.frombuffer(data, dtype, counts["vertex"], start)
+            face = np.frombuffer(data, PLY_FACE, counts["face"], start + vertex.nbytes)
+        except (ValueError, KeyError, IndexError) as e:
+            raise InputError(f"{path}: not a mesh mapsam wrote, or cut short ({e})") from e
+        verts = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float32)
+        conf = vertex["confidence"] / np.float32(255) if "confidence" in names else None
+        return cls(verts, face["v"].astype(np.int32), vertex["label"].copy(), conf)
 
 
 def extract_mesh(grid: BlockGrid, voxel_size: float, model: MeasurementModel | None) -> Mesh:
@@ -98,8 +135,8 @@ def extract_mesh(grid: BlockGrid, voxel_size: float, model: MeasurementModel | N
     if not faces:
         return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
     verts, tris = _merge(np.concatenate(vertices), np.concatenate(faces), voxel_size)
-    labels = _vertex_labels(grid, voxel_size, model, verts)
-    return Mesh(verts.astype(np.float32), tris.astype(np.int32), labels)
+    labels, confidence = _vertex_labels(grid, voxel_size, model, verts)
+    return Mesh(verts.astype(np.float32), tris.astype(np.int32), labels, confidence)
 
 
 def _chunk_volumes(grid: BlockGrid) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -146,15 +183,18 @@ def _merge(verts: np.ndarray, tris: np.ndarray, voxel: float) -> tuple[np.ndarra
 
 def _vertex_labels(
     grid: BlockGrid, voxel_size: float, model: MeasurementModel | None, verts: np.ndarray
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Each vertex's fused label and its posterior (None without a model)."""
     if model is None or len(verts) == 0:
-        return np.zeros(len(verts), np.uint8)
+        return np.zeros(len(verts), np.uint8), None
     out = np.zeros(len(verts), np.uint8)
+    confidence = np.zeros(len(verts), np.float32)
     step = 1 << 16
     for i in range(0, len(verts), step):
         pts = torch.from_numpy(verts[i : i + step]).to(grid.device)
         pos = grid.lookup_voxels(torch.floor(pts / voxel_size).long())
         scores = grid.flat("scores")[pos.clamp(min=0)]
-        label, _ = model.label_and_confidence(scores)
+        label, conf = model.label_and_confidence(scores)
         out[i : i + step] = torch.where(pos >= 0, label, 0).cpu().numpy().astype(np.uint8)
-    return out
+        confidence[i : i + step] = torch.where(pos >= 0, conf, 0).cpu().numpy()
+    return out, confidence

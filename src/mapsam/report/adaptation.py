@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from mapsam import labels as nyu40
 from mapsam.adaptation.record import trained_end
 from mapsam.report import panels
 from mapsam.report.figures import figure_png
@@ -166,7 +165,7 @@ def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes |
 
     cfg = from_args(AdaptConfig, rec["config"])
     source = load_checkpoint(rec["checkpoint"]).model
-    rows = []
+    rows, shown = [], set()
     for step, scene_dir in zip(rec["steps"], rec["scenes"], strict=True):
         scene = cfg.scene.open(scene_dir)
         frames = spread(select_frames(scene).validation, per_scene)
@@ -179,11 +178,11 @@ def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes |
         }
         for i in frames:
             rgb, gt = scene.read_rgb(i), scene.read_gt(i)
-            tiles = [panels.tile(rgb, f"{scene.name} #{i}"), panels.tile(nyu40.colorize(gt), "GT")]
+            tiles = [panels.tile(rgb, f"{scene.name} #{i}"), panels.label_tile(gt, "GT", shown)]
             for name, net in nets.items():
                 labels = net.predict(rgb[None], scene).labels[0]
                 cm = ConfusionMatrix()
                 cm.update(labels, gt)
-                tiles.append(panels.tile(nyu40.colorize(labels), f"{name} {100 * cm.miou:.1f}"))
+                tiles.append(panels.label_tile(labels, f"{name} {100 * cm.miou:.1f}", shown))
             rows.append(np.concatenate(tiles, axis=1))
-    return panels.panel_png(rows) if rows else None
+    return panels.panel_png(rows, shown) if rows else None

@@ -7,10 +7,9 @@ import html
 import json
 from pathlib import Path
 
-from mapsam import labels as nyu40
 from mapsam.evaluation import THESIS_RULE
 from mapsam.io import write_bytes, write_text
-from mapsam.report import figures, panels
+from mapsam.report import figures, map_view, panels
 from mapsam.report.results import CellResult, Results, load_results
 from mapsam.report.tables import all_tables
 
@@ -20,28 +19,12 @@ STYLE = """body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1300p
 table{border-collapse:collapse;margin:.5em 0 1.5em;font-size:13px}
 td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}
 td:first-child{text-align:left}.up{background:#dff3df}.down{background:#f8dede}
-.note{color:#666;font-size:12px}img{max-width:100%}pre{background:#f6f6f6;padding:1em}
-.legend span{display:inline-block;margin:2px 8px 2px 0;font-size:12px}
-.legend i{display:inline-block;width:12px;height:12px;margin-right:4px;vertical-align:middle}"""
+.note{color:#666;font-size:12px}img{max-width:100%}pre{background:#f6f6f6;padding:1em}"""
 
 
 def _img(data: bytes, alt: str) -> str:
     encoded = base64.b64encode(data).decode()
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{encoded}">'
-
-
-def _legend(res: Results) -> str:
-    ids = set()
-    for c in res.cells:
-        for m in c.per_scene.values():
-            ev = m.get("evaluation") or {}
-            ids |= {nyu40.ID[n] for n in ev.get("pseudo", {}).get("per_class_iou", {})}
-    spans = "".join(
-        f"<span><i style='background:rgb{tuple(int(x) for x in nyu40.PALETTE[i])}'>"
-        f"</i>{nyu40.NAMES[i]}</span>"
-        for i in sorted(ids)
-    )
-    return f"<div class='legend'>{spans}</div>"
 
 
 def _panel_pair(res: Results) -> tuple[CellResult, list[CellResult]] | None:
@@ -109,6 +92,13 @@ def write_report(run_root: str | Path, adapt_root: str | Path | None = None) -> 
     for t in tables:
         body.append(t.to_html())
         md.append(t.to_markdown())
+    views = map_view.run_views(res)
+    if views:
+        body += ["<h2>The semantic map in 3D</h2>", map_view.view_html(views)]
+        md.append(
+            "The semantic map of each scene can be turned in 3D in report.html (mesh files: "
+            "`<scene>/map_*/mesh.ply`).\n"
+        )
     matrix = res.group("matrix")
     if matrix and any(c.deltas(THESIS_RULE) for c in matrix):
         chart = figures.delta_bars(
@@ -126,9 +116,10 @@ def write_report(run_root: str | Path, adapt_root: str | Path | None = None) -> 
             ("best", "Where refinement helped most"),
             ("worst", "Failure cases: where refinement hurt most"),
         ):
-            rows = [panels.panel(res, s, i, shown) for s, i, _ in picked[kind]]
+            ids: set[int] = set()
+            rows = [panels.panel(res, s, i, shown, ids) for s, i, _ in picked[kind]]
             if rows:
-                data = panels.panel_png(rows)
+                data = panels.panel_png(rows, ids)
                 body += [
                     f"<h2>{title}</h2>",
                     f"<p class='note'>{' | '.join(columns)} — per-frame mIoU in each title</p>",
@@ -137,7 +128,6 @@ def write_report(run_root: str | Path, adapt_root: str | Path | None = None) -> 
                 name = f"panels_{kind}.png"
                 write_bytes(res.root / name, data)
                 md.append(f"### {title}\n\n![{title}]({name})\n")
-        body.append(_legend(res))
     if adapt_root is not None:
         adapt_body, adapt_md = adaptation_section(Path(adapt_root), res.root)
         body += adapt_body

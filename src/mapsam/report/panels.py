@@ -51,34 +51,44 @@ def tile(image: np.ndarray, title: str) -> np.ndarray:
     return out
 
 
+def label_tile(labels: np.ndarray, title: str, shown: set[int]) -> np.ndarray:
+    """``labels`` in the NYU40 colours as a tile; the ids it holds join ``shown`` (the legend's)."""
+    shown.update(int(i) for i in np.unique(labels))
+    return tile(nyu40.colorize(labels), title)
+
+
 def _labels(run_root: Path, rel: str, frame_id: int) -> np.ndarray:
     path = run_root / rel / f"{frame_id}.png"
     return read_single_channel(path, (np.uint8,), "label image")
 
 
-def panel(res: Results, scene: str, frame_id: int, cells: list[CellResult]) -> np.ndarray:
-    """One row: RGB | GT | pseudo | each cell's refined labels, with per-frame mIoU."""
+def panel(
+    res: Results, scene: str, frame_id: int, cells: list[CellResult], shown: set[int]
+) -> np.ndarray:
+    """One row: RGB | GT | pseudo | each cell's refined labels, with per-frame mIoU; the ids
+    shown join ``shown``."""
     first = cells[0].per_scene[scene]
     size = tuple(res.config["frames"]["size"])
     sc = Scene(res.scene_dirs[scene], size=size)
     gt = sc.read_gt(frame_id)
     per = first["evaluation"]["per_frame"][str(frame_id)]
+    pseudo = _labels(res.root, first["dirs"]["pseudo"], frame_id)
     tiles = [
         tile(sc.read_rgb(frame_id), f"{scene} #{frame_id}"),
-        tile(nyu40.colorize(gt), "GT"),
-        tile(
-            nyu40.colorize(_labels(res.root, first["dirs"]["pseudo"], frame_id)),
-            f"pseudo {per['pseudo']:.1f}",
-        ),
+        label_tile(gt, "GT", shown),
+        label_tile(pseudo, f"pseudo {per['pseudo']:.1f}", shown),
     ]
     for c in cells:
         m = c.per_scene[scene]
         score = m["evaluation"]["per_frame"][str(frame_id)].get("refined", float("nan"))
         refined = _labels(res.root, m["dirs"]["refined"], frame_id)
-        tiles.append(tile(nyu40.colorize(refined), f"{c.strategy} {score:.1f}"))
+        tiles.append(label_tile(refined, f"{c.strategy} {score:.1f}", shown))
     return np.concatenate(tiles, axis=1)
 
 
-def panel_png(rows: list[np.ndarray]) -> bytes:
-    _, buf = cv2.imencode(".png", cv2.cvtColor(np.concatenate(rows, 0), cv2.COLOR_RGB2BGR))
+def panel_png(rows: list[np.ndarray], shown: set[int]) -> bytes:
+    """The rows one under the other, the legend of the ``shown`` ids below them."""
+    sheet = np.concatenate(rows, 0)
+    sheet = np.concatenate([sheet, nyu40.legend(shown, sheet.shape[1])], 0)
+    _, buf = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     return buf.tobytes()

@@ -55,28 +55,7 @@ def contact_sheet(scene_dir: str | Path, rows: int = 4, tile_width: int = TILE_W
                 _caption(tile, text)
         lines.append(np.hstack(tiles))
     sheet = np.vstack(lines)
-    return np.vstack([sheet, _legend(np.flatnonzero(seen[1:]) + 1, sheet.shape[1])])
-
-
-def _legend(ids: np.ndarray, width: int) -> np.ndarray:
-    per_row, cell_h = 4, 20
-    n_rows = max(1, -(-len(ids) // per_row))
-    img = np.full((n_rows * cell_h + 6, width, 3), 255, np.uint8)
-    cell_w = width // per_row
-    for k, c in enumerate(ids):
-        x, y = (k % per_row) * cell_w + 6, (k // per_row) * cell_h + 4
-        cv2.rectangle(img, (x, y), (x + 14, y + 14), nyu40.PALETTE[c].tolist(), -1)
-        cv2.putText(
-            img,
-            nyu40.NAMES[c],
-            (x + 20, y + 12),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.42,
-            (0, 0, 0),
-            1,
-            cv2.LINE_AA,
-        )
-    return img
+    return np.vstack([sheet, nyu40.legend(np.flatnonzero(seen[1:]) + 1, sheet.shape[1])])
 
 
 def write_preview(
