@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,9 @@ import pytest
 
 from mapsam import labels as nyu40
 from mapsam.data import Frame, SceneWriter
+from mapsam.data.label_folder import write_depth, write_labels
+from mapsam.mapping.mesh import Mesh
+from mapsam.pipeline.layout import MESH_FILE, SceneRun
 
 
 def plane_depth(K: np.ndarray, size: tuple[int, int], z0: float = 2.0, slope: float = 0.5):
@@ -126,3 +130,50 @@ def write_room_scene(root: Path, factor: float = 1.0, **kw) -> list[Frame]:
             Frame(f.index, f.rgb, f.depth * np.float32(factor), f.pose, f.K_color, f.K_depth)
         )
     return frames
+
+
+PLANE_SIZE = (64, 48)
+PLANE_K = np.array([[50.0, 0, 31.5], [0, 50.0, 23.5], [0, 0, 1]])
+
+
+def plane_mesh(n: int = 40) -> Mesh:
+    """A grid on the plane z = 2 m in front of the cameras: wall above y = 0, floor below."""
+    x, y = np.meshgrid(np.linspace(-1.6, 1.6, n), np.linspace(-0.9, 0.9, n))
+    verts = np.stack([x.ravel(), y.ravel(), np.full(n * n, 2.0)], 1).astype(np.float32)
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    faces = np.concatenate([np.stack([i, i + 1, i + n], 1), np.stack([i + 1, i + n + 1, i + n], 1)])
+    labels = np.where(verts[:, 1] < 0, nyu40.ID["wall"], nyu40.ID["floor"]).astype(np.uint8)
+    return Mesh(verts, faces.astype(np.int32), labels, np.linspace(0.4, 1, n * n, dtype=np.float32))
+
+
+@pytest.fixture
+def plane_run(tmp_path):
+    """A run folder by hand: one scene looking at a plane 2 m away, its mesh, pseudo-labels (all
+    wall) and refined labels (floor on the left half of every frame)."""
+    scene_dir, run = tmp_path / "scene0000_00", tmp_path / "run"
+    writer = SceneWriter(scene_dir, color_ext="png")
+    out = SceneRun(run, scene_dir.name)
+    pseudo, refined = out.pseudo(0.05), out.root / "refined_5cm_calc"
+    for i in range(3):
+        pose = np.eye(4)
+        pose[0, 3] = 0.05 * i
+        depth = np.full(PLANE_SIZE[::-1], 2.0, np.float32)
+        gt = np.full(PLANE_SIZE[::-1], nyu40.ID["wall"], np.uint8)
+        writer.write(
+            Frame(i, np.zeros((*PLANE_SIZE[::-1], 3), np.uint8), depth, pose, PLANE_K, PLANE_K, gt)
+        )
+        write_labels(pseudo, i, np.full(PLANE_SIZE[::-1], nyu40.ID["wall"], np.uint8))
+        write_depth(pseudo, i, depth)
+        labels = np.full(PLANE_SIZE[::-1], nyu40.ID["wall"], np.uint8)
+        labels[:, : PLANE_SIZE[0] // 2] = nyu40.ID["floor"]
+        write_labels(refined, i, labels)
+    out.map(0.05).mkdir(parents=True)
+    plane_mesh().write_ply(out.map(0.05) / MESH_FILE)
+    metrics = {"scene": scene_dir.name, "voxel_size": 0.05, "strategy": "calc", "options": "x",
+               "evaluation": {}, "timings": {},
+               "dirs": {"pseudo": str(pseudo.relative_to(run)),
+                        "refined": str(refined.relative_to(run))}}  # fmt: skip
+    (run / "metrics.json").write_text(json.dumps({"scenes": {scene_dir.name: metrics}}))
+    config = {"scenes": [str(scene_dir)], "frames": {"size": list(PLANE_SIZE)}}
+    (run / "config.json").write_text(json.dumps(config))
+    return run, scene_dir, metrics

@@ -201,11 +201,23 @@ def test_cli_online_over_a_scene_with_refined_labels(stream, tmp_path, capsys):
         "online", str(scene_dir), "--checkpoint", str(ckpt), "--out", str(tmp_path / "out"),
         "--size", "80x60", "--voxel-size", "0.1", "--integrate-every", "2", "--keyframe-every", "4",
         "--train-every", "8", "--round-steps", "1", "--min-keyframes", "2", "--batch-size", "2",
-        "--device", "cpu", "--max-frames", "12",
+        "--device", "cpu", "--max-frames", "12", "--rerun-save", str(tmp_path / "online.rrd"),
     ]  # fmt: skip
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "frames 12" in out and "model swaps" in out
+    # --rerun-save: every frame with its live labels and GT, the three keyframes' labels, the map
+    # growing (a mesh at frame 0, every 30 frames and at the end) and both scores (frames 0, 10).
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for c in RrdReader(tmp_path / "online.rrd").stream():
+        rows[c.entity_path] = rows.get(c.entity_path, 0) + c.num_rows
+    image = "/target-B/camera/image"
+    assert rows[f"{image}/rgb"] == rows[f"{image}/live"] == rows[f"{image}/gt"] == 12
+    assert rows[f"{image}/keyframe"] == 3 and rows[f"{image}/depth"] == 12
+    assert rows["/target-B/miou/live"] == rows["/target-B/miou/source"] == 2
+    assert rows["/target-B/mesh"] == 2
     record = json.loads((tmp_path / "out" / "online.json").read_text())
     status = record["status"]
     assert status["frames_in"] == 12 and status["keyframes"] == 3 and status["rounds_done"] >= 1
@@ -247,6 +259,9 @@ def test_cli_online_over_a_bag(stream, tmp_path, capsys):
     assert set(load_checkpoint(tmp_path / "out" / "model.pt").bn_domains) == {"online"}
     assert main([*args[:1], str(tmp_path / "missing.bag"), *args[2:]]) == 2
     assert "missing.bag: bag not found" in capsys.readouterr().err
+    assert main([*args, "--max-frames", "-3", "--out", str(tmp_path / "neg")]) == 2
+    assert "--max-frames must be >= 1, got -3" in capsys.readouterr().err
+    assert not (tmp_path / "neg").exists()
 
 
 def test_bad_periods_are_clear_errors():

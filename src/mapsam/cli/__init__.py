@@ -33,6 +33,7 @@ COMMANDS = {
     "run": "mapsam.cli.run",
     "experiment": "mapsam.cli.experiment",
     "report": "mapsam.cli.report",
+    "view": "mapsam.cli.view",
     "adapt": "mapsam.cli.adapt",
     "adapt-report": "mapsam.cli.adapt_report",
     "online": "mapsam.cli.online",

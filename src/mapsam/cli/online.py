@@ -34,6 +34,15 @@ def add_online_arguments(p: argparse.ArgumentParser, out_required: bool = True) 
     p.add_argument("--out", required=out_required, help="folder for model.pt, map and online.json")
     add_scene_arguments(p)
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument(
+        "--rerun", action="store_true",
+        help="stream the loop to the Rerun viewer (frames, live labels, the map growing, both "
+        "mIoU curves); needs the view extra: pip install 'mapsam[view]'",
+    )  # fmt: skip
+    p.add_argument(
+        "--rerun-save", type=Path, default=None, metavar="FILE.rrd",
+        help="as --rerun, into a recording to open later (`rerun FILE.rrd`)",
+    )  # fmt: skip
     # a stream has no epochs and no known length for a learning-rate schedule
     skip = ("epochs", "workers", "poly_power", "warmup_steps")
     add_arguments(p, OnlineRunConfig, skip=skip)
@@ -55,6 +64,7 @@ def open_source(path: str, args: argparse.Namespace):
 
 def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """Stream ``args.source`` once through the loop into ``out``; returns online.json's record."""
+    import contextlib
     import itertools
 
     from mapsam.adaptation.config import OnlineRunConfig
@@ -63,6 +73,7 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     from mapsam.config import from_args, to_dict
     from mapsam.data.scannet import Scene
     from mapsam.device import pick_device, seed_everything
+    from mapsam.errors import InputError
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
     from mapsam.progress import progress
@@ -70,6 +81,8 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     from mapsam.segmentation.bn_domains import SOURCE, apply_bn_state, resolve_domain, scene_domain
     from mapsam.segmentation.checkpoint import load_checkpoint
 
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {args.max_frames}")
     run_cfg = from_args(OnlineRunConfig, args)
     cfg = run_cfg.online.validate()
     run_cfg.map.validate()  # before any work: a stream has no scene to choose --voxel auto from
@@ -91,19 +104,33 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     else:
         domains[domain] = domains[start]
     sam = build_sam(run_cfg.sam) if cfg.labels == "refined" else None
-    with owned_folder(out, "online"):
+    viewer: contextlib.AbstractContextManager = contextlib.nullcontext()
+    if args.rerun or args.rerun_save:
+        from mapsam.report.rerun_log import RerunLog
+
+        viewer = RerunLog(f"online-{Path(args.source).name}", args.rerun_save)
+    with owned_folder(out, "online"), viewer as recording:
         loop = OnlineLoop(
             ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device, domains, domain
         )
         rounds: list[dict] = []
         frames = itertools.islice(source, args.max_frames)
         total = min(len(source), args.max_frames or len(source))
-        for frame in progress(frames, "online", total=total, status=loop.status.line):
+        shown = None
+        if recording is not None:
+            from mapsam.report.rerun_log import StreamLog
+
+            shown = StreamLog(recording, domain or "stream")
+        for n, frame in enumerate(progress(frames, "online", total=total, status=loop.status.line)):
             done = loop.status.rounds_done
-            loop.push(frame)
+            live = loop.push(frame)
+            if shown is not None:
+                shown.frame(n, frame, live, loop)
             if loop.status.rounds_done > done:
                 rounds.append(loop.status.to_dict())
         status = loop.close()
+        if shown is not None:
+            shown.close(loop)
         kept = loop.bn_domains if cfg.train_params != "all" else {}
         save_model(out / "model.pt", loop.model, ckpt.backbone, to_dict(run_cfg), kept,
                    status.to_dict())  # fmt: skip
