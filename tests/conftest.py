@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,10 @@ from mapsam.data import Frame, SceneWriter
 from mapsam.data.label_folder import write_depth, write_labels
 from mapsam.mapping.mesh import Mesh
 from mapsam.pipeline.layout import MESH_FILE, SceneRun
+from mapsam.refinement.embedding_cache import EMBEDDING_DIR_ENV
+
+# SAM's embeddings go to a folder of this test session, not the user's cache (and start empty).
+os.environ[EMBEDDING_DIR_ENV] = tempfile.mkdtemp(prefix="mapsam-test-embeddings-")
 
 
 def plane_depth(K: np.ndarray, size: tuple[int, int], z0: float = 2.0, slope: float = 0.5):

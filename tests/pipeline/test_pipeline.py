@@ -380,3 +380,20 @@ def test_the_ray_executor_without_ray_says_how_to_install_it(tiny_inputs, tmp_pa
         "needs Ray, which is not installed: pip install -e '.[cluster]'" in capsys.readouterr().err
     )
     assert not (tmp_path / "run").exists()
+
+
+def test_bench_loop_labels_again_without_the_encoder(tiny_inputs, capsys):
+    """The warm pass of `bench loop` finds every frame's embedding (no encoder pass), and its
+    labels, hence its adaptation, are those of the cold pass."""
+    scene, ckpt = tiny_inputs
+    args = ["bench", "loop", str(scene), "--checkpoint", str(ckpt), "--every", "3", "--size",
+            "80x60", "--epochs", "1", "--batch-size", "2", "--device", "cpu", "--json"]  # fmt: skip
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    cold, warm = result["passes"]
+    assert cold["embedding_cache"]["misses"] > 0 and cold["embedding_cache"]["hits"] == 0
+    assert warm["embedding_cache"] == {"hits": cold["embedding_cache"]["misses"], "misses": 0,
+                                       "corrupt": 0, "evicted": 0}  # fmt: skip
+    assert warm["gain"] == cold["gain"] and warm["prompts_per_frame"] == cold["prompts_per_frame"]
+    assert set(cold["seconds"]) == {"segment", "integrate", "render", "refine"}
+    assert 0 < cold["label_cpu_utilisation_pct"] <= 100 and result["warm_over_cold"] > 0

@@ -20,6 +20,7 @@ BENCHES: dict[str, str] = {
     "mapping": "mapsam.bench.mapping",
     "cluster": "mapsam.bench.cluster",
     "online": "mapsam.bench.online",
+    "loop": "mapsam.bench.loop",
 }
 """Stage name -> module holding its benchmark."""
 

@@ -34,11 +34,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="folder of map confidences <frame>.png (default: the pseudo folder's confidence/)",
     )
-    p.add_argument(
-        "--embedding-cache",
-        default=None,
-        help="folder keeping image embeddings between runs (keyed by image, size and model)",
-    )
     p.add_argument("--overwrite", action="store_true", help="redo frames already refined")
     add_arguments(p, RefineConfig)
     add_arguments(p, SamConfig)
@@ -58,11 +53,11 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline.stage_dir import StageDir
     from mapsam.refinement.backends import build_sam
     from mapsam.refinement.config import RefineConfig, SamConfig, preset_string
-    from mapsam.refinement.embedding_cache import EmbeddingCache
+    from mapsam.refinement.embedding_cache import open_cache
 
     cfg = from_args(RefineConfig, args)
     options = cfg.options()
-    sam_cfg = from_args(SamConfig, args)
+    sam_cfg = from_args(SamConfig, args).validate()
     scene = Scene(args.scene, size=None)
     pseudo = Path(args.pseudo)
     if not pseudo.is_dir():
@@ -87,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         stage = StageDir(out, params, lambda i: [*files(i), masks_path(out, i)])
         stage.begin()
         todo = list(frames) if args.overwrite else stage.todo(frames)
-        cache = EmbeddingCache(directory=args.embedding_cache)
+        cache = open_cache(sam_cfg.embedding_cache, sam_cfg.embedding_cache_gb)
         timing = stages.refine(
             scene, todo, pseudo, out, cfg, options, sam, cache, stage, confidence, masks=True
         )
@@ -102,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
             "segmenter": {**to_dict(sam_cfg), "model_id": sam.model_id},
             "mean_ms_per_frame": {k: round(v, 1) for k, v in timing["ms_per_frame"].items()},
             "mean_prompts_per_frame": round(timing["prompts_per_frame"], 1),
-            "embedding_cache": {"hits": cache.hits, "misses": cache.misses},
+            "embedding_cache": cache.counts(),
         }
         write_json(out / "refine.json", summary)
     print(

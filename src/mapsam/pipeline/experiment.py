@@ -127,11 +127,12 @@ class ExperimentJob(RunJob):
 
     def run(self, scene_dir: Path, models: Models) -> tuple[dict[str, Any], float]:
         """The metrics of every cell by name, and the seconds they took."""
-        from mapsam.refinement import EmbeddingCache
+        from mapsam.refinement.embedding_cache import open_cache
 
         start = time.perf_counter()
         scene = self.cfg.frames.open(scene_dir)
-        cache = EmbeddingCache(max_items=2 * len(scene) + 2)
+        sam = self.cfg.sam
+        cache = open_cache(sam.embedding_cache, sam.embedding_cache_gb, 2 * len(scene) + 2)
         per_cell = {}
         for k, cell in enumerate(progress(self.plan, f"{scene.name}: cells", unit="cell")):
             cfg = cell_config(self.cfg, cell, scene)

@@ -121,13 +121,14 @@ def run_scene(
     """All stages on one scene; returns (and writes) its metrics and timings.
 
     ``cache`` (an EmbeddingCache) lets several configurations of one scene share SAM's image
-    embeddings; by default each call keeps its own. ``notices=False`` keeps quiet what an
+    embeddings; by default each call opens the one ``cfg.sam`` names (the user's embedding
+    folder unless ``--embedding-cache none``). ``notices=False`` keeps quiet what an
     earlier call on the scene said already (an experiment's later cells). ``voxel_choice``: the
     scene's choice for ``--voxel auto`` when made already (:func:`scene_voxels`).
     ``refine=False`` stops after the ray cast: a caller that wants only the pseudo-labels (an
     adaptation round on ``--labels pseudo``) does not pay for SAM, and ``models.sam`` may be None.
     """
-    from mapsam.refinement import EmbeddingCache
+    from mapsam.refinement.embedding_cache import open_cache
 
     fc = cfg.frames
     scene = fc.open(scene_dir)
@@ -232,7 +233,8 @@ def run_scene(
             stages.refined_files(refined_dir),
         )
         labelled["refined"] = refined
-        cache = cache if cache is not None else EmbeddingCache()
+        if cache is None:
+            cache = open_cache(cfg.sam.embedding_cache, cfg.sam.embedding_cache_gb)
         timings["refine"] = stages.cached(
             refined,
             render_ids,

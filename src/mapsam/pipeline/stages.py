@@ -181,6 +181,7 @@ def refine(
         )
         return FrameInputs(rgb, labels, conf)
 
+    before = cache.counts() if cache is not None else {}
     start = time.perf_counter()
     refined = refine_frames(sam, ids, load, cfg, cache, options)
     for i, result in progress(refined, f"{rgb_scene.name}: refine", total=len(ids)):
@@ -197,6 +198,8 @@ def refine(
     totals = log.totals
     summary["prompts_per_frame"] = totals.pop("prompt_count", 0) / n
     summary["ms_per_frame"] = {k: 1000 * v / n for k, v in totals.items()}
+    if cache is not None:  # the encoder passes the embedding cache saved (hits) or did not
+        summary["embedding_cache"] = {k: v - before[k] for k, v in cache.counts().items()}
     return summary
 
 
