@@ -29,6 +29,7 @@ import hashlib, json, pathlib, sys
 import torch
 
 VOLATILE = {"timings", "created", "id", "key", "keys", "params", "ms", "ms_per_frame", "stat",
+            "embedding_cache",
             "totals"}
 
 def scrub(value):

@@ -176,6 +176,20 @@ def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any], base: C | N
     return dataclasses.replace(base, **kwargs)
 
 
+def unknown_keys(cls: type, record: dict[str, Any], prefix: str = "") -> list[str]:
+    """The keys of ``record`` (a saved config, nesting kept) that name no field of ``cls``, as
+    dotted paths: what :func:`from_args` would silently drop."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+    out = []
+    for key, value in record.items():
+        if key not in fields:
+            out.append(prefix + key)
+        elif dataclasses.is_dataclass(fields[key]) and isinstance(value, dict):
+            out += unknown_keys(fields[key], value, f"{prefix}{key}.")
+    return out
+
+
 def to_dict(cfg: Any) -> dict[str, Any]:
     """A JSON-ready dict of a config (paths as strings, tuples as lists), nesting kept."""
 

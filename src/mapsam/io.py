@@ -49,17 +49,34 @@ WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO)
 """OSErrors of writing a file's data (a full disk, a quota, ...): the file is not replaced."""
 NOTHING_LOST = (
     "nothing was lost: every file is written to a temporary file and renamed over the old one "
-    "only when complete, so the files already there are whole; free space and run the command "
+    "only when complete, so the files already there are whole; {fix} and run the command "
     "again, it resumes"
 )
+_FIX = {errno.EROFS: "the file system is read-only: write to another --out",
+        errno.EIO: "the disk reported an input/output error: check it"}  # fmt: skip
+
+
+def not_written(path: str | Path | None, reason: str, code: int | None = None) -> InputError:
+    """A file's data could not be written (a full disk, a read-only file system, ...): says
+    which file, why, that nothing was lost, and what to do."""
+    fix = _FIX.get(code, "free space") if code is not None else "free space"
+    where = f"{path}: could not be written" if path else "a file could not be written"
+    return InputError(f"{where} ({reason}); {NOTHING_LOST.format(fix=fix)}")
 
 
 def output_error(path: Path, e: OSError) -> InputError:
     """An OSError of writing as an InputError that names the path and says what is wrong."""
     if isinstance(e, NotADirectoryError | FileExistsError):
+        broken = (p for p in (path, *path.parents) if p.is_symlink() and not p.exists())
+        dangling = next(broken, None)
+        if dangling is not None:
+            return InputError(
+                f"{path}: cannot write here: {dangling} is a symbolic link to "
+                f"{os.readlink(dangling)}, which does not exist"
+            )
         return InputError(f"{path}: cannot write here: a file stands where a folder is expected")
     if e.errno in WRITE_ERRNOS:
-        return InputError(f"{path}: could not be written ({e.strerror or e}); {NOTHING_LOST}")
+        return not_written(path, e.strerror or str(e), e.errno)
     return InputError(f"{path}: cannot write here ({e.strerror or e})")
 
 
@@ -257,11 +274,16 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def read_json(path: str | Path, what: str = "JSON file") -> Any:
+def read_json(path: str | Path, what: str = "JSON file") -> dict[str, Any]:
+    """The JSON object in ``path``; InputError naming the file when it is missing, not JSON, or
+    not an object."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: {what} not found")
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: {what} is not valid JSON ({e})") from None
+    if not isinstance(data, dict):  # every file mapsam reads is an object
+        raise InputError(f"{path}: {what} must be a JSON object, found {type(data).__name__}")
+    return data

@@ -19,7 +19,8 @@ import os
 import shlex
 import sys
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,22 +37,35 @@ def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-def _is_json_object(path: Path) -> bool:
-    try:
-        return isinstance(json.loads(path.read_text()), dict)
-    except (OSError, ValueError):
-        return False
+@dataclass(frozen=True)
+class LegacyRecord:
+    """The record file an older mapsam left in a folder of a kind, and the keys it always held:
+    what ``--adopt`` checks before it takes an unmarked folder over."""
+
+    name: str
+    keys: tuple[str, ...]
+
+    def missing(self, folder: Path) -> list[str] | None:
+        """The keys ``folder``'s record lacks (empty when it is one), None when it is not a
+        JSON object at all."""
+        try:
+            record = json.loads((folder / self.name).read_text())
+        except (OSError, ValueError):
+            return None
+        return [k for k in self.keys if k not in record] if isinstance(record, dict) else None
 
 
 ADOPT_HINT = "a folder an older mapsam made (no marker yet) is taken over with --adopt"
 
 
-def claim(folder: str | Path, kind: str, legacy_record: str | None = None) -> dict[str, Any]:
+def claim(
+    folder: str | Path, kind: str, legacy_record: LegacyRecord | None = None
+) -> dict[str, Any]:
     """Make ``folder`` (or take it over) as a mapsam ``kind`` folder; returns its marker.
 
     Refuses a file, a folder of another kind, and a non-empty folder without the marker.
     ``legacy_record`` is given only when the user asked to adopt such a folder (``--adopt``):
-    it is then taken over if it holds that record file, which an older mapsam wrote.
+    it is then taken over if it holds that record file with the keys an older mapsam wrote.
     """
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
@@ -72,10 +86,17 @@ def claim(folder: str | Path, kind: str, legacy_record: str | None = None) -> di
                 "does not write over files it did not make: choose a new or empty folder"
                 + (f"; {ADOPT_HINT}" if kind in ADOPTABLE_KINDS else "")
             )
-        if not _is_json_object(folder / legacy_record):
+        missing = legacy_record.missing(folder)
+        if missing is None:
             raise InputError(
                 f"{folder}: --adopt takes over only a folder an older mapsam made, and this one "
-                f"holds no {legacy_record}; choose a new or empty folder"
+                f"holds no {legacy_record.name}; choose a new or empty folder"
+            )
+        if missing:
+            raise InputError(
+                f"{folder / legacy_record.name}: not a record mapsam wrote (no "
+                f"{', '.join(missing)}), so {folder} is not taken over; choose a new or empty "
+                "folder"
             )
         print(f"notice: {folder}: adopted as a {kind} folder (--adopt)", file=sys.stderr)
     make_dirs(folder)
@@ -149,7 +170,7 @@ def _read_holder(fd: int) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def owned_folder(
-    folder: str | Path, kind: str, legacy_record: str | None = None
+    folder: str | Path, kind: str, legacy_record: LegacyRecord | None = None
 ) -> Iterator[dict[str, Any]]:
     """Claim ``folder`` (see :func:`claim`), lock it, and clear temporary files a killed run
     left in it; yields the marker. The lock is released when the block ends. A folder this
@@ -174,3 +195,55 @@ def owned_folder(
         raise
     finally:
         lock.release()
+
+
+LEDGER_FILE = ".mapsam-written.json"
+"""In a folder mapsam does not own, the names of the files it wrote there (``--out FILE``)."""
+
+
+def _ledger(folder: Path) -> dict[str, Any]:
+    path = folder / LEDGER_FILE
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return record if isinstance(record, dict) else {}
+
+
+def claim_files(paths: dict[Path, Callable[[Path], bool] | None], command: str) -> list[Path]:
+    """Let ``command`` write the single files ``paths`` into folders it does not own: each must
+    be new, one a mapsam command recorded writing there (``.mapsam-written.json`` beside it),
+    or one its predicate shows by its content to be mapsam's (an older mapsam wrote it before
+    the record existed). Anything else is refused, naming the file, before a byte is written;
+    the files are then recorded as this command's. Returns the paths."""
+    theirs = []
+    for path, is_ours in paths.items():
+        if path.is_dir():
+            raise InputError(f"{path}: is a folder; give the file to write")
+        recorded = path.name in _ledger(path.parent)
+        if path.exists() and not recorded and (is_ours is None or not is_ours(path)):
+            theirs.append(path)
+    if theirs:
+        names = ", ".join(str(p) for p in theirs)
+        raise InputError(
+            f"{names}: exists and was not written by mapsam, so it is not replaced: move it "
+            "away or choose another --out"
+        )
+    for folder in {p.parent for p in paths}:
+        ledger = _ledger(folder)
+        ledger.update({p.name: command for p in paths if p.parent == folder})
+        write_json(folder / LEDGER_FILE, ledger)
+    return list(paths)
+
+
+def json_with(*keys: str) -> Callable[[Path], bool]:
+    """A predicate of :func:`claim_files`: the file is a JSON object holding ``keys``."""
+
+    def check(path: Path) -> bool:
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return False
+        return isinstance(record, dict) and all(k in record for k in keys)
+
+    return check

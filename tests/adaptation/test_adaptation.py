@@ -265,6 +265,15 @@ def test_cli_adapt_and_report(inputs, tmp_path, capsys):
     md = (pipeline / "report.md").read_text()
     assert "## Adaptation" in md and "| target_0 |" in md and "| target_1 |" in md
     assert (pipeline / "adaptation_examples.png").read_bytes()[:4] == b"\x89PNG"
+    # The adaptation of other rooms is refused under a run's table, before any file is written.
+    elsewhere = tmp_path / "elsewhere_run"
+    elsewhere.mkdir()
+    room = {"scene": "room", "scene_id": "trajectory:another", "evaluation": {}, "dirs": {}}
+    write_json(elsewhere / "metrics.json", {"scenes": {"room": room}})
+    write_json(elsewhere / "config.json", {"scenes": [str(tmp_path / "room")]})
+    assert main(["report", str(elsewhere), "--adapt", str(tmp_path / "run")]) == 2
+    assert "none of which is a scene of" in capsys.readouterr().err
+    assert sorted(p.name for p in elsewhere.iterdir()) == ["config.json", "metrics.json"]
     assert (
         main(
             [

@@ -250,7 +250,7 @@ def test_cli_online_over_a_bag(stream, tmp_path, capsys):
     args = [
         "online", str(bag), "--checkpoint", str(ckpt), "--out", str(tmp_path / "out"),
         "--pose-topic", topics.pose_topic, "--size", "80x60", "--voxel-size", "0.1",
-        "--labels", "pseudo", "--train-every", "4", "--round-steps", "1", "--min-keyframes", "1",
+        "--labels", "pseudo", "--train-every", "4", "--round-steps", "1", "--min-keyframes", "2",
         "--keyframe-every", "2", "--batch-size", "2", "--device", "cpu", "--max-frames", "8",
     ]  # fmt: skip
     assert main(args) == 0
@@ -259,9 +259,16 @@ def test_cli_online_over_a_bag(stream, tmp_path, capsys):
     assert set(load_checkpoint(tmp_path / "out" / "model.pt").bn_domains) == {"online"}
     assert main([*args[:1], str(tmp_path / "missing.bag"), *args[2:]]) == 2
     assert "missing.bag: bag not found" in capsys.readouterr().err
+    (tmp_path / "photos").mkdir()
+    assert main([*args[:1], str(tmp_path / "photos"), *args[2:]]) == 2
+    assert "photos: neither a scene folder (no color/) nor a ROS 2 bag" in capsys.readouterr().err
     assert main([*args, "--max-frames", "-3", "--out", str(tmp_path / "neg")]) == 2
     assert "--max-frames must be >= 1, got -3" in capsys.readouterr().err
-    assert not (tmp_path / "neg").exists()
+    assert main([*args, "--batch-size", "1", "--out", str(tmp_path / "one")]) == 2
+    assert "--batch-size 1, --min-keyframes 2: a round trains on batches of 2" in (
+        capsys.readouterr().err
+    )
+    assert not (tmp_path / "neg").exists() and not (tmp_path / "one").exists()
 
 
 def test_bad_periods_are_clear_errors():

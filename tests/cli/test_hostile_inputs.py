@@ -189,6 +189,39 @@ def generate_over_their_record(world: World, name: str) -> list:
 
 GEN = ["--frames", "2", "--color-size", "32x24", "--depth-size", "32x24"]
 
+
+def json_replaced(where: str, text: str = "[1]") -> Callable[[World, str], Path]:
+    """A copy of the finished run (``run/...``) or of S (``scene/...``) with one JSON file
+    replaced by ``text``; returns the copy."""
+
+    def make(world: World, name: str) -> Path:
+        kind, rel = where.split("/", 1)
+        if kind == "run":
+            root = Path(shutil.copytree(world.run, world.case_dir(name) / "run"))
+        else:
+            root = world.copy_scene(name)
+        (root / rel).write_text(text)
+        return root
+
+    return make
+
+
+def adapt_with_pipeline_config(text: str) -> Callable[[World, str], list]:
+    def make(world: World, name: str) -> list:
+        config = theirs(world, name) / "pipeline.json"
+        config.write_text(text)
+        out = config.parent.parent / "a"
+        return ["adapt", world.scene, "--checkpoint", world.ckpt, "--size", SIZE, "--device",
+                "cpu", "--pipeline-config", config, "--out", out]  # fmt: skip
+
+    return make
+
+
+def evaluate_args(world: World, out: Path) -> list:
+    return ["evaluate", world.scene, "--checkpoint", world.ckpt, "--out", out, "--size", SIZE,
+            "--device", "cpu"]  # fmt: skip
+
+
 # (name, set-up -> command line, exit status, words the error must hold)
 CASES: list[tuple[str, Callable[[World, str], list], int, str]] = [
     # 1, 7: bad settings on a finished run change nothing
@@ -416,6 +449,132 @@ CASES: list[tuple[str, Callable[[World, str], list], int, str]] = [
             ("jpeg-truncated", broken_colour("truncated"), "5.jpg: truncated JPEG"),
             ("colour-other-size", broken_colour("size"), "5.jpg: colour image is 80x60"),
             ("pose-mirrored", mirrored_pose, "determinant -1"),
+        )
+    ],
+    # issue 44, 8-9: a file outside a folder mapsam owns is replaced only when mapsam wrote it
+    (
+        "evaluate-out-over-the-checkpoint",
+        lambda w, n: evaluate_args(w, w.ckpt),
+        2,
+        "tiny.pt: exists and was not written by mapsam",
+    ),
+    (
+        "evaluate-out-over-the-scene-metadata",
+        lambda w, n: evaluate_args(w, w.scene / "mapsam.json"),
+        2,
+        "mapsam.json: exists and was not written by mapsam",
+    ),
+    (
+        "train-source-over-their-record",
+        lambda w, n: [
+            "train-source",
+            w.scene,
+            "--out",
+            theirs(w, n, "model.json") / "model.pt",
+            "--epochs",
+            "1",
+            "--size",
+            SIZE,
+            "--device",
+            "cpu",
+        ],
+        2,
+        "model.json: exists and was not written by mapsam",
+    ),
+    (
+        "run-adopt-their-config",
+        lambda w, n: w.run_args("--adopt", out=theirs(w, n, "config.json", "metrics.json")),
+        2,
+        "config.json: not a record mapsam wrote (no scenes, frames, network, map)",
+    ),
+    (
+        "adapt-adopt-their-record",
+        lambda w, n: [
+            "adapt",
+            w.scene,
+            "--checkpoint",
+            w.ckpt,
+            "--adopt",
+            "--out",
+            theirs(w, n, "adapt.json"),
+        ],
+        2,
+        "adapt.json: not a record mapsam wrote",
+    ),
+    # issue 44, 7, 11: a pipeline config is checked whole before any scene is labelled
+    *[
+        (f"adapt-pipeline-config-{label}", adapt_with_pipeline_config(text), 2, words)
+        for label, text, words in (
+            ("unknown-key", '{"map": {"voxel": 0.05}, "colour": 1}', "map.voxel, colour: not "),
+            ("voxel-negative", '{"map": {"voxel_size": -3}}', "voxel_size"),
+        )
+    ],
+    (
+        "adapt-pipeline-config-beside-labels-from",
+        lambda w, n: [
+            "adapt",
+            w.scene,
+            "--checkpoint",
+            w.ckpt,
+            "--labels-from",
+            w.run,
+            "--pipeline-config",
+            w.run / "config.json",
+            "--out",
+            w.root / "cases" / n / "a",
+        ],
+        2,
+        "with --labels-from and one round none is",
+    ),
+    # issue 44, 4: a label folder of one scene is not fused or refined along another's poses
+    (
+        "map-labels-of-another-scene",
+        lambda w, n: [
+            "map",
+            w.other,
+            "--labels",
+            w.run / "S" / "deeplab",
+            "--out",
+            w.case_dir(n) / "m.npz",
+            "--size",
+            SIZE,
+            "--voxel",
+            "0.1",
+        ],
+        2,
+        "--labels",
+    ),
+    (
+        "refine-pseudo-of-another-scene",
+        lambda w, n: [
+            "refine",
+            w.other,
+            "--pseudo",
+            w.run / "S" / "pseudo_5cm",
+            "--out",
+            w.case_dir(n) / "r",
+        ],
+        2,
+        "--other-scene",
+    ),
+    # issue 44, 12: a JSON file that holds no object is named, not a traceback
+    (
+        "info-metadata-a-list",
+        lambda w, n: ["info", json_replaced("scene/mapsam.json")(w, n)],
+        2,
+        "mapsam.json: scene metadata must be a JSON object, found list",
+    ),
+    *[
+        (
+            f"run-{label}-a-list",
+            lambda w, n, rel=rel: w.run_args(out=json_replaced(f"run/{rel}")(w, n)),
+            2,
+            f"{Path(rel).name}: ",
+        )
+        for label, rel in (
+            ("stage-record", "S/deeplab/stage.json"),
+            ("marker", ".mapsam.json"),
+            ("config", "config.json"),
         )
     ],
 ]

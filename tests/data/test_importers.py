@@ -303,6 +303,21 @@ def test_folder_missing_depth_exits_2_naming_it(tmp_path, capsys):
     assert "--intrinsics is required" in capsys.readouterr().err
 
 
+def test_intrinsics_of_another_size_or_no_valid_pose_write_nothing(tmp_path, capsys):
+    write_folder(tmp_path / "rec")
+    argv = ["import", "folder", str(tmp_path / "rec"), "--out", str(tmp_path / "s"), *FOLDER_ARGS]
+    assert main([*argv, "--intrinsics", "585 585 320 240"]) == 2  # a 640x480 K, 64x48 images
+    assert "colour intrinsics: principal point (320, 240) is far from the centre of the 64x48" in (
+        capsys.readouterr().err
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec"]
+    for pose in (tmp_path / "rec" / "traj").iterdir():
+        pose.write_text("nan " * 16)
+    assert main([*argv, "--intrinsics", "60 60 31.5 23.5"]) == 2
+    assert "none of the 3 frames has a valid (finite, rigid) pose" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec"]
+
+
 def test_import_refuses_an_existing_scene(tmp_path, capsys):
     write_folder(tmp_path / "rec")
     (tmp_path / "s").mkdir()

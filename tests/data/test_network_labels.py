@@ -124,6 +124,13 @@ def test_arrays_of_logits_and_label_images(scene, tmp_path):
         ("class", "frame-000000.lamp.png: class 'lamp' is not in the class map"),
         ("id", "000001.png: label id 9 is not in the class map"),
         ("channels", "0.npy: 3 channels, but"),
+        ("nan", "1.npy: 5 scores are NaN or infinite"),
+        ("negative", "1.npy: scores in [-0.5, 1], not probabilities in [0, 1]"),
+        (
+            "logits",
+            "1.npy: scores in [0, 7], not probabilities in [0, 1]; if the files hold "
+            "logits, give --scores logits",
+        ),
     ],
 )
 def test_bad_inputs_exit_2_naming_the_file_and_keep_the_old_labels(
@@ -156,6 +163,15 @@ def test_bad_inputs_exit_2_naming_the_file_and_keep_the_old_labels(
             np.save(tmp_path / "masks" / f"{i}.npy", np.zeros((3, 48, 64), np.float32))
         write_class_map(tmp_path / "two.txt", "0 shelves\n1 books\n")
         argv = ["--probabilities", "{id}.npy", "--classes", tmp_path / "two.txt"]
+    else:  # scores that are not probabilities in frame 1's array
+        for i in range(3):
+            probs = np.full((2, 48, 64), 0.5, np.float32)
+            if i == 1:
+                probs[0, :1, :5] = {"nan": np.nan, "negative": -0.5, "logits": 7.0}[case]
+                probs[1, 0, 0] = {"nan": 0.5, "negative": 1.0, "logits": 0.0}[case]
+            np.save(tmp_path / "masks" / f"{i}.npy", probs)
+        write_class_map(tmp_path / "two.txt", "0 shelves\n1 books\n")
+        argv = ["--probabilities", "{id}.npy", "--classes", tmp_path / "two.txt"]
     assert import_labels(tmp_path, *argv) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
@@ -169,12 +185,12 @@ BIAS = np.array([0, 0.2, 0, 0], np.float32)
 ONNX_CLASSES = "0 wall\n1 floor\n2 books\n3 0\n"
 
 
-def conv_model(path, layout="nchw", fixed=None) -> None:
+def conv_model(path, layout="nchw", fixed=None, channels=3) -> None:
     """A one-layer ONNX network, built node by node (no download, no torch export)."""
     from onnx import TensorProto, helper, numpy_helper, save
 
     h, w = fixed or ("h", "w")
-    shape = [1, 3, h, w] if layout == "nchw" else [1, h, w, 3]
+    shape = [1, channels, h, w] if layout == "nchw" else [1, h, w, channels]
     nodes, x = [], "image"
     if layout == "nhwc":
         nodes.append(helper.make_node("Transpose", ["image"], ["x"], perm=[0, 3, 1, 2]))
@@ -189,7 +205,7 @@ def conv_model(path, layout="nchw", fixed=None) -> None:
         [helper.make_tensor_value_info("image", TensorProto.FLOAT, shape)],
         [helper.make_tensor_value_info("scores", TensorProto.FLOAT, None)],
         [
-            numpy_helper.from_array(WEIGHTS.reshape(4, 3, 1, 1), "W"),
+            numpy_helper.from_array(WEIGHTS[:, :channels].reshape(4, channels, 1, 1), "W"),
             numpy_helper.from_array(BIAS, "B"),
         ],
     )
@@ -250,12 +266,17 @@ def test_segment_onnx_feeds_a_fixed_input_size_and_resizes_back(scene, tmp_path)
         (ONNX_CLASSES, ["--mean", "0.5"], "--mean: give 3 numbers"),
         (ONNX_CLASSES, ["--checkpoint", "ck.pt"], "--checkpoint (DeepLab) or --onnx"),
         ("wall wall\n", [], "onnx.txt: class 'wall' is not a number"),
+        (ONNX_CLASSES, ["--mean", "nan", "nan", "nan"], "output holds NaN or infinite scores"),
+        (ONNX_CLASSES, ["--layout", "nhwc"], "has 32 channels where --layout nhwc puts the colour"),
+        (ONNX_CLASSES, ["grey"], "has 1 channels where --layout nchw puts the colour"),
     ],
 )
 def test_segment_onnx_refuses_what_it_cannot_map_or_feed(
     scene, tmp_path, capsys, classes, flags, message
 ):
-    conv_model(tmp_path / "m.onnx")
+    grey = flags == ["grey"]
+    flags = [] if grey else flags
+    conv_model(tmp_path / "m.onnx", fixed=(24, 32), channels=1 if grey else 3)
     write_class_map(tmp_path / "onnx.txt", classes)
     assert segment_onnx(tmp_path, *flags) == 2
     err = capsys.readouterr().err

@@ -23,9 +23,9 @@ ray = pytest.importorskip("ray", reason="Ray is not installed: pip install -e '.
 pytestmark = pytest.mark.slow
 SIZE = (64, 48)
 RAY = ExecutorConfig(executor="ray")
-CLOCK = {"seconds", "seconds_per_frame", "ms_per_frame", "ms", "totals"}
-"""Wall-clock fields (and the stage totals of seconds): they differ between any two runs,
-whatever the executor."""
+CLOCK = {"seconds", "seconds_per_frame", "ms_per_frame", "ms", "totals", "embedding_cache"}
+"""Wall-clock fields (and the stage totals of seconds), and the embedding folder's hits: they
+differ between any two runs, whatever the executor."""
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import os
 import re
 import shutil
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -255,6 +256,18 @@ def test_a_rerun_with_new_settings_never_leaves_old_metrics(tiny_inputs, clean_r
     assert json.loads((run / "config.json").read_text())["refine"]["preset"] == "erd"
     assert not (run / "metrics.json").exists(), "no metrics of other settings beside config.json"
     assert main(["report", str(run)]) == 2
+
+
+def test_the_scene_by_a_relative_path_is_the_same_run(tiny_inputs, clean_run, tmp_path,
+                                                     monkeypatch, capsys):  # fmt: skip
+    scene, ckpt = tiny_inputs
+    run = tmp_path / "run"
+    shutil.copytree(clean_run[0], run)
+    monkeypatch.chdir(scene.parent)
+    capsys.readouterr()
+    run_pipeline([Path(scene.name)], run, config(ckpt))
+    assert "settings differ" not in capsys.readouterr().err
+    assert (run / "metrics.json").is_file()
 
 
 def test_a_changed_scene_recomputes_the_stages_that_read_it(tiny_inputs, tmp_path, monkeypatch):

@@ -333,9 +333,21 @@ def test_an_unmarked_folder_is_adopted_only_when_the_user_says_so(scene, tmp_pat
                                                                   capsys):  # fmt: skip
     from mapsam.pipeline import run
 
+    # A user's folder whose config.json is theirs is not taken over, --adopt or not.
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "config.json").write_text('{"editor": "vim"}')
+    (theirs / "metrics.json").write_text('{"mine": 1}')
+    assert main([*run_args(scene, theirs), "--adopt"]) == 2
+    err = capsys.readouterr().err
+    assert "config.json: not a record mapsam wrote (no scenes, frames, network, map)" in err
+    assert (theirs / "config.json").read_text() == '{"editor": "vim"}'
+    assert sorted(p.name for p in theirs.iterdir()) == ["config.json", "metrics.json"]
+
     legacy = tmp_path / "legacy"
     legacy.mkdir()
-    (legacy / "config.json").write_text("{}")
+    older = '{"scenes": [], "frames": {}, "network": {}, "map": {}}'
+    (legacy / "config.json").write_text(older)
     assert main(run_args(scene, legacy)) == 2
     assert "taken over with --adopt" in capsys.readouterr().err
     assert sorted(p.name for p in legacy.iterdir()) == ["config.json"]
@@ -346,7 +358,7 @@ def test_an_unmarked_folder_is_adopted_only_when_the_user_says_so(scene, tmp_pat
     monkeypatch.setattr(run, "load_models", stop)
     assert main([*run_args(scene, legacy), "--adopt"]) == 130
     assert "adopted as a run folder (--adopt)" in capsys.readouterr().err
-    assert (legacy / MARKER_FILE).is_file() and (legacy / "config.json").read_text() == "{}"
+    assert (legacy / MARKER_FILE).is_file() and (legacy / "config.json").read_text() == older
 
 
 def test_a_second_run_is_refused_before_it_loads_its_models(scene, tmp_path, monkeypatch, capsys):

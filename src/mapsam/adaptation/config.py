@@ -302,6 +302,11 @@ class AdaptConfig:
             )
         if self.rounds < 1:
             raise InputError(f"--rounds {self.rounds}: must be >= 1")
+        if self.pipeline_config is not None and self.labels_from is not None and self.rounds == 1:
+            raise InputError(
+                f"--pipeline-config {self.pipeline_config}: it sets how scenes are labelled here, "
+                "and with --labels-from and one round none is; drop it, or give --rounds 2"
+            )
         if not 0 <= value["holdout"] < 1 or self.holdout_gap < 0:
             raise InputError(
                 f"{describe('holdout')}, --holdout-gap {self.holdout_gap}: need a share in "
@@ -385,6 +390,11 @@ class OnlineConfig:
             raise InputError(f"{', '.join(bad)}: must be >= 1")
         if not 0 <= self.augment.classmix <= 1:
             raise InputError(f"--classmix {self.augment.classmix:g}: the share must be in [0, 1]")
+        if self.train.batch_size < 2 or self.min_keyframes < 2:
+            raise InputError(
+                f"--batch-size {self.train.batch_size}, --min-keyframes {self.min_keyframes}: a "
+                "round trains on batches of 2 or more keyframes (batch norm's statistics need 2)"
+            )
         if self.train_params not in get_args(TrainedParams):
             raise InputError(
                 f"train_params {self.train_params!r}: one of {', '.join(get_args(TrainedParams))}"

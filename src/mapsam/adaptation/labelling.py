@@ -15,7 +15,7 @@ from torch import nn
 
 from mapsam.adaptation.config import AdaptConfig
 from mapsam.adaptation.layout import labels_root
-from mapsam.config import from_args, to_dict
+from mapsam.config import from_args, to_dict, unknown_keys
 from mapsam.data.fingerprint import scene_id
 from mapsam.data.scannet import Scene
 from mapsam.device import pick_device
@@ -64,8 +64,17 @@ def labelling_config(cfg: AdaptConfig) -> RunConfig:
     if path is None and cfg.labels_from is not None and (cfg.labels_from / CONFIG_FILE).is_file():
         path = cfg.labels_from / CONFIG_FILE
     record = read_json(path, "pipeline config") if path else {}
+    unknown = unknown_keys(RunConfig, record) if path == cfg.pipeline_config else []
+    if unknown:
+        raise InputError(
+            f"{path}: {', '.join(unknown)}: not settings of `mapsam run` (a config.json a run "
+            "wrote holds only those)"
+        )
     run_cfg = from_args(RunConfig, record)
     run_cfg.frames.size, run_cfg.frames.label_map = cfg.scene.size, cfg.scene.label_map
+    run_cfg.frames.validate()  # before any scene is labelled: a bad setting is refused first
+    run_cfg.map.validate(auto=True)
+    run_cfg.sam.validate()
     return run_cfg
 
 

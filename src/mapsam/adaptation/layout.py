@@ -16,9 +16,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mapsam.output_folder import LegacyRecord
+
 ADAPT_KIND = "adapt"
 """The kind of folder ``mapsam adapt`` owns (see mapsam.output_folder)."""
 RECORD_FILE = "adapt.json"
+RECORD = LegacyRecord(RECORD_FILE, ("config", "checkpoint", "scenes", "steps"))
+"""What ``adapt --adopt`` checks: an older mapsam's adapt folder holds adapt.json with these."""
 FIGURE_FILE = "adapt.png"
 TABLE_FILE = "adapt.md"
 MODEL_FILE = "model.pt"

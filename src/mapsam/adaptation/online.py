@@ -195,7 +195,7 @@ class Trainer:
                 np.bincount(lab.ravel(), minlength=nyu40.NUM_CLASSES + 1) for _, lab in samples
             )
             weights = class_weights(counts).to(self.device)
-        batch = max(2, min(cfg.train.batch_size, len(samples)))
+        batch = min(cfg.train.batch_size, len(samples))  # >= 2 (OnlineConfig.validate)
         train = cfg.train
         if cfg.bn == "blend":  # the buffer's statistics, a share of the way from the prior's
             apply_bn_state(self.model, self.prior)

@@ -355,6 +355,7 @@ def adapt_scene(
     last = rounds[-1]
     step = {
         "scene": scene.name,
+        "scene_id": scene_id(scene),
         "position": k,
         "labels": last["labels"],
         "train_frames": last["train_frames"],

@@ -15,7 +15,7 @@ import sys
 
 from mapsam import __version__
 from mapsam.errors import InputError, ScenesFailed
-from mapsam.io import NOTHING_LOST, WRITE_ERRNOS
+from mapsam.io import WRITE_ERRNOS, not_written
 
 COMMANDS = {
     "info": "mapsam.cli.info",
@@ -85,9 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:
         if e.errno not in WRITE_ERRNOS:
             raise
-        where = f"{e.filename}: " if e.filename else ""
-        print(f"mapsam {args.command}: error: {where}{e.strerror or e}; {NOTHING_LOST}",
-              file=sys.stderr)  # fmt: skip
+        error = not_written(e.filename, e.strerror or str(e), e.errno)
+        print(f"mapsam {args.command}: error: {error}", file=sys.stderr)
         return 2
     except ScenesFailed as e:
         print(f"mapsam {args.command}: error: {e}", file=sys.stderr)

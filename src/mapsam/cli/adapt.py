@@ -60,7 +60,7 @@ def kept_line(r: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.config import AdaptConfig
-    from mapsam.adaptation.layout import ADAPT_KIND, FIGURE_FILE, RECORD_FILE, TABLE_FILE
+    from mapsam.adaptation.layout import ADAPT_KIND, FIGURE_FILE, RECORD, RECORD_FILE, TABLE_FILE
     from mapsam.adaptation.sequence import adapt_sequence
     from mapsam.config import from_args
     from mapsam.io import write_bytes, write_text
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{step['scene']}: trained {step['train_seconds']:.0f} s", flush=True)
 
     out = Path(args.out)
-    with owned_folder(out, ADAPT_KIND, legacy_record=RECORD_FILE if args.adopt else None):
+    with owned_folder(out, ADAPT_KIND, legacy_record=RECORD if args.adopt else None):
         result = adapt_sequence(
             args.scenes,
             args.checkpoint,

@@ -26,7 +26,8 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.adaptation.layout import RECORD_FILE
     from mapsam.errors import InputError
     from mapsam.io import read_json, write_bytes, write_text
-    from mapsam.report.adaptation import adaptation_figure, adaptation_table
+    from mapsam.output_folder import owned_folder
+    from mapsam.report.adaptation import adaptation_figure, adaptation_table, adapted_scenes
 
     names = args.names or [Path(r).name for r in args.runs]
     if len(names) != len(args.runs):
@@ -35,9 +36,12 @@ def run(args: argparse.Namespace) -> int:
         n: read_json(Path(r) / RECORD_FILE, "adaptation metrics")
         for n, r in zip(names, args.runs, strict=True)
     }
-    scenes = {tuple(rec["scenes"]) for rec in runs.values()}
-    if len(scenes) > 1:
-        raise InputError("the runs adapted on different scene sequences; compare like with like")
+    scenes = {n: adapted_scenes(rec) for n, rec in runs.items()}
+    if len(set(scenes.values())) > 1:
+        listed = "; ".join(f"{n}: {', '.join(ids)}" for n, ids in scenes.items())
+        raise InputError(
+            f"the runs adapted on different scene sequences ({listed}); compare like with like"
+        )
     # "no adaptation" is the first run's source model on its source-validation set: every run's
     # gains and source change must be against the same one.
     references = {n: (rec["checkpoint"], tuple(rec["source_val"])) for n, rec in runs.items()}
@@ -54,8 +58,9 @@ def run(args: argparse.Namespace) -> int:
         )
     out = Path(args.out)
     table = adaptation_table(runs)
-    write_bytes(out / "adaptation.png", adaptation_figure(runs))
-    write_text(out / "adaptation.md", table + "\n![adaptation](adaptation.png)\n")
+    with owned_folder(out, "adapt-report"):  # a folder of the user's is never written over
+        write_bytes(out / "adaptation.png", adaptation_figure(runs))
+        write_text(out / "adaptation.md", table + "\n![adaptation](adaptation.png)\n")
     print(table)
     print(f"wrote {out / 'adaptation.md'} and {out / 'adaptation.png'}")
     return 0

@@ -52,3 +52,38 @@ def print_json(obj: Any) -> None:
         return v
 
     print(json.dumps(clean(obj), indent=2))
+
+
+def add_other_scene_argument(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument(
+        "--other-scene",
+        action="store_true",
+        help=f"use {what} made of another scene than SCENE (refused without)",
+    )
+
+
+def check_folder_scene(folder, scene, other_scene: bool, flag: str) -> None:
+    """Refuse a label folder made of another scene than ``scene`` (its record, segment.json or
+    render.json, or the run's metrics.json of a run's stage folder, names the scene it was made
+    of) unless ``other_scene``: another room's labels would be fused or refined along this
+    room's poses. A folder that records no scene is not checked."""
+    from pathlib import Path
+
+    from mapsam.data.fingerprint import scene_id
+    from mapsam.errors import InputError
+    from mapsam.io import read_json
+    from mapsam.pipeline.layout import METRICS_FILE, SEGMENT_RECORD
+
+    folder = Path(folder)
+    made_of = None
+    for record in (folder / SEGMENT_RECORD, folder / "render.json", folder.parent / METRICS_FILE):
+        if record.is_file():
+            made_of = read_json(record, "label folder record").get("scene_id")
+            if made_of:
+                break
+    here = scene_id(scene)
+    if made_of and made_of != here and not other_scene:
+        raise InputError(
+            f"{flag} {folder}: made of scene {made_of}, not {scene.root} ({here}); give "
+            "--other-scene to use it all the same"
+        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from mapsam.cli.common import add_scene_arguments, print_json
 
@@ -42,12 +43,15 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.data.scene_config import SceneConfig
     from mapsam.data.selection import SelectionConfig
     from mapsam.io import write_json
+    from mapsam.output_folder import claim_files, json_with
     from mapsam.segmentation.config import NetworkConfig
     from mapsam.segmentation.inference import load_labeler
     from mapsam.segmentation.scoring import format_table, score_groups
 
     every = from_args(SelectionConfig, args).validate().every
     labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
+    if args.out:  # before the work: a user's file at --out is never replaced
+        claim_files({Path(args.out): json_with("checkpoint", "backbone", "groups")}, "evaluate")
     result = score_groups(labeler, args.scenes, args.group_by, every, from_args(SceneConfig, args))
     result = {"checkpoint": str(ckpt.path), "backbone": ckpt.backbone, **result}
     if args.out:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mapsam.cli.common import add_map_stage_arguments, print_json
+from mapsam.cli.common import add_map_stage_arguments, add_other_scene_argument, print_json
 
 HELP = "fuse a scene's depth and labels into a semantic TSDF map"
 
@@ -34,6 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="map file to write (.npz); mesh (.ply) and record (.json) beside",
     )
     p.add_argument("--no-mesh", action="store_true", help="do not export the mesh")
+    add_other_scene_argument(p, "--labels")
     add_map_stage_arguments(p)
     add_arguments(p, MapConfig, base=scene_map_config())
     p.set_defaults(run=run)
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from mapsam.cli.common import open_scene
+    from mapsam.cli.common import check_folder_scene, open_scene
     from mapsam.config import from_args, to_dict
     from mapsam.data.depth_check import check_scene_depth, depth_statistics
     from mapsam.data.fingerprint import scene_id
@@ -85,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = from_args(MapConfig, args, scene_map_config()).validate(auto=True)
     scene = open_scene(args.scene, args)
     labels = label_source(args.labels, scene)
+    if isinstance(labels, Path):
+        check_folder_scene(labels, scene, args.other_scene, "--labels")
     sel = require_frames(scene, select_frames(scene, every=stage.every, read_gt=False))
     scene.check_files(sel.frames)
     stats = depth_statistics(scene, sel.frames)

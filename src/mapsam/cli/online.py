@@ -56,9 +56,15 @@ def open_source(path: str, args: argparse.Namespace):
     from mapsam.config import from_args
     from mapsam.data.rosbag import BagSource, BagSync, BagTopics
     from mapsam.data.scannet import COLOR_DIR
+    from mapsam.errors import InputError
 
     if (Path(path) / COLOR_DIR).is_dir():
         return open_scene(path, args)
+    if Path(path).is_dir() and not (Path(path) / "metadata.yaml").is_file():
+        raise InputError(
+            f"{path}: neither a scene folder (no {COLOR_DIR}/) nor a ROS 2 bag (no "
+            "metadata.yaml): give a ScanNet-layout scene, a .bag file or a ROS 2 bag folder"
+        )
     return BagSource(path, from_args(BagTopics, args), args.size, from_args(BagSync, args))
 
 

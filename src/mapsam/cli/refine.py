@@ -22,6 +22,7 @@ HELP = "refine pseudo-labels with SAM (calculated or grid prompts)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from mapsam.cli.common import add_other_scene_argument
     from mapsam.config import add_arguments
     from mapsam.refinement.config import RefineConfig, SamConfig
 
@@ -35,12 +36,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="folder of map confidences <frame>.png (default: the pseudo folder's confidence/)",
     )
     p.add_argument("--overwrite", action="store_true", help="redo frames already refined")
+    add_other_scene_argument(p, "--pseudo labels")
     add_arguments(p, RefineConfig)
     add_arguments(p, SamConfig)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from mapsam.cli.common import check_folder_scene
     from mapsam.config import from_args, to_dict
     from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, stat_digest
     from mapsam.data.label_folder import CONFIDENCE_DIR, frame_ids
@@ -65,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     frames = frame_ids(pseudo)
     if not frames:
         raise InputError(f"{pseudo}: no pseudo-labels <frame>.png")
+    check_folder_scene(pseudo, scene, args.other_scene, "--pseudo")
     unknown = sorted(set(frames) - set(scene.frame_ids))
     if unknown:
         raise InputError(f"{pseudo}: frames {unknown[:5]} are not in scene {scene.root}")

@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.camera import format_size
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args, to_dict
+    from mapsam.data.fingerprint import scene_id
     from mapsam.data.selection import require_frames, select_frames
     from mapsam.device import pick_device
     from mapsam.io import write_json
@@ -90,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         record = {
             "map": str(args.map),
             "scene": str(scene.root),
+            "scene_id": scene_id(scene),
             "size": format_size(scene.working_size),
             "every": stage.every,
             **to_dict(render_cfg),

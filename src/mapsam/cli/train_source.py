@@ -36,12 +36,26 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from mapsam.config import from_args
     from mapsam.io import read_json, write_bytes
+    from mapsam.output_folder import claim_files, json_with
     from mapsam.report.training import training_curve
+    from mapsam.segmentation.checkpoint import is_mapsam_checkpoint
     from mapsam.segmentation.config import SourceConfig
-    from mapsam.segmentation.source_training import train_source
+    from mapsam.segmentation.source_training import stage_path, train_source
     from mapsam.segmentation.train import summary_path
 
     cfg = from_args(SourceConfig, args)
+    out = Path(args.out)
+    record_of = json_with("checkpoint", "backbone", "config")
+    head = stage_path(out, "head")
+    # before the work: a user's file where training writes is never replaced
+    targets = {
+        out: is_mapsam_checkpoint,
+        summary_path(out): record_of,
+        out.with_suffix(".png"): lambda _: record_of(summary_path(out)),
+        head: is_mapsam_checkpoint,
+        summary_path(head): record_of,
+    }
+    claim_files(targets, "train-source")
 
     def report(entry: dict) -> None:
         head = entry.get("stage") == "head"

@@ -199,6 +199,22 @@ class NetworkFiles:
                     f"{missing[0]} ({len(missing)} of {len(ids)} frames missing)"
                 )
 
+    def _check_scores(self, scores: np.ndarray, path: Path) -> None:
+        """Refuse NaN or infinite scores, and probabilities outside [0, 1] (logits given as
+        probabilities would make every pixel the largest logit's class, silently)."""
+        finite = np.isfinite(scores)
+        if not finite.all():
+            raise InputError(
+                f"{path}: {int((~finite).sum())} scores are NaN or infinite; the network's "
+                "output is broken there"
+            )
+        lo, hi = float(scores.min()), float(scores.max())
+        if self.cfg.scores == "probabilities" and (lo < -1e-3 or hi > 1 + 1e-3):
+            raise InputError(
+                f"{path}: scores in [{lo:.3g}, {hi:.3g}], not probabilities in [0, 1]; if the "
+                "files hold logits, give --scores logits"
+            )
+
     def load(
         self, frame_id: int, size: Size, check: Callable[[np.ndarray, Path], None]
     ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -233,6 +249,7 @@ class NetworkFiles:
             scores = np.moveaxis(scores, -1, 0) if self.cfg.channels_last else scores
             check(scores[0], path)
             nyu_of = channel_table(self.class_map, len(scores), str(path), self.map_file)
+        self._check_scores(scores, path if not self.per_class else self.path(frame_id, keys[0]))
         scores = resize_scores(scores.astype(np.float32), size)
         if self.cfg.scores == "logits":
             scores = softmax(scores)

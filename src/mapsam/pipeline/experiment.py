@@ -23,7 +23,7 @@ from mapsam.config import option, to_dict
 from mapsam.data.scannet import Scene
 from mapsam.errors import InputError
 from mapsam.io import write_json
-from mapsam.output_folder import owned_folder
+from mapsam.output_folder import LegacyRecord, owned_folder
 from mapsam.pipeline.config import RunConfig
 from mapsam.pipeline.executor import ExecutorConfig, execute
 from mapsam.pipeline.layout import RUN_KIND
@@ -31,6 +31,7 @@ from mapsam.pipeline.run import Models, RunJob, check_scenes, load_models, run_s
 from mapsam.progress import progress
 
 EXPERIMENT_FILE = "experiment.json"
+EXPERIMENT_RECORD = LegacyRecord(EXPERIMENT_FILE, ("scene_dirs", "config", "cells", "scenes"))
 BASELINE = "erd+nWm+Ns"
 ABLATIONS: dict[str, dict[str, Any]] = {
     "Max": {"preset": "max"},
@@ -192,7 +193,7 @@ def run_experiment(
         result["seconds"] = {scenes[k].name: done[k][1] for k in order}
         write_json(run_root / EXPERIMENT_FILE, result)
 
-    with owned_folder(run_root, RUN_KIND, legacy_record=EXPERIMENT_FILE if adopt else None):
+    with owned_folder(run_root, RUN_KIND, legacy_record=EXPERIMENT_RECORD if adopt else None):
         models = load_models(job, executor)
         execute(job, [s.root for s in scenes], executor, models, record)
     return result

@@ -23,11 +23,14 @@ from pathlib import Path
 
 from mapsam.camera import Size, format_size
 from mapsam.config import to_dict
+from mapsam.output_folder import LegacyRecord
 from mapsam.refinement.config import RefineConfig, StrategyOptions, preset_string
 
 RUN_KIND = "run"
 """The kind of folder ``mapsam run`` and ``mapsam experiment`` own (see mapsam.output_folder)."""
 CONFIG_FILE = "config.json"
+RUN_RECORD = LegacyRecord(CONFIG_FILE, ("scenes", "frames", "network", "map"))
+"""What ``run --adopt`` checks: an older mapsam's run folder holds a config.json with these."""
 METRICS_FILE = "metrics.json"
 SELECTION_FILE = "selection.json"
 MAP_FILE = "map.npz"

@@ -32,6 +32,7 @@ from mapsam.pipeline.layout import (
     MESH_FILE,
     METRICS_FILE,
     RUN_KIND,
+    RUN_RECORD,
     SceneRun,
 )
 from mapsam.pipeline.reused_labels import reused_labels
@@ -315,10 +316,13 @@ def start_record(run_root: Path, record: dict[str, Any]) -> None:
     old metrics."""
     config_path = run_root / CONFIG_FILE
     previous = read_json(config_path, "run config") if config_path.is_file() else None
-    if previous is not None and previous != record:
-        changed = sorted(
-            k for k in record.keys() | previous.keys() if record.get(k) != previous.get(k)
-        )
+
+    def same_paths(rec: dict[str, Any]) -> dict[str, Any]:  # a scene by any path is the scene
+        return {**rec, "scenes": [str(Path(p).resolve()) for p in rec.get("scenes", [])]}
+
+    if previous is not None and same_paths(previous) != same_paths(record):
+        now, before = same_paths(record), same_paths(previous)
+        changed = sorted(k for k in now.keys() | before.keys() if now.get(k) != before.get(k))
         print(
             f"notice: {run_root}: settings differ from the last run here ({', '.join(changed)}); "
             "its metrics.json is replaced when this run ends",
@@ -379,7 +383,7 @@ def run_pipeline(
     voxels = scene_voxels(scenes, cfg)
     check_stage_folders(run_root, scenes, cfg, voxels)
     job = RunJob(run_root, cfg, voxels)
-    with owned_folder(run_root, RUN_KIND, legacy_record=CONFIG_FILE if adopt else None):
+    with owned_folder(run_root, RUN_KIND, legacy_record=RUN_RECORD if adopt else None):
         models = load_models(job, executor)
         start_record(run_root, {"scenes": [str(d) for d in scene_dirs], **to_dict(cfg)})
         start = time.perf_counter()

@@ -144,6 +144,16 @@ def scene_table(rec: dict[str, Any]) -> Table:
     )
 
 
+def adapted_scenes(rec: dict[str, Any]) -> tuple[str, ...]:
+    """The scenes an adaptation record adapted on, by id (a record from before ids were kept:
+    by resolved path), so that two runs on copies of a scene match and two rooms alike named
+    do not."""
+    steps = rec.get("steps", [])
+    if steps and all(s.get("scene_id") for s in steps):
+        return tuple(s["scene_id"] for s in steps)
+    return tuple(str(Path(p).resolve()) for p in rec.get("scenes", []))
+
+
 def network_of(root: Path, rec: dict[str, Any], step: dict[str, Any]) -> Path:
     """The adapted network that scored ``step``: the scene's own (independent) or the one after
     the sequence."""

@@ -7,6 +7,7 @@ import html
 import json
 from pathlib import Path
 
+from mapsam.errors import InputError
 from mapsam.evaluation import THESIS_RULE
 from mapsam.io import write_bytes, write_text
 from mapsam.report import figures, map_view, panels
@@ -40,15 +41,34 @@ def _panel_pair(res: Results) -> tuple[CellResult, list[CellResult]] | None:
     return calc, [c for c in (grid, calc) if c is not None]
 
 
-def adaptation_section(adapt_root: Path, out: Path) -> tuple[list[str], list[str]]:
-    """HTML and markdown of a ``mapsam adapt`` run: per scene the labels it trained on, the
-    source model and the adapted network on its validation frames; the figure; the same frames
-    side by side. Images are also written into ``out``."""
+def adaptation_record(adapt_root: Path, res: Results) -> dict:
+    """The record of the adaptation run ``adapt_root``, refused (before the report writes a
+    file) when it adapted on none of the run's scenes."""
     from mapsam.adaptation.layout import RECORD_FILE
     from mapsam.io import read_json
-    from mapsam.report.adaptation import adaptation_figure, examples_png, scene_table
+    from mapsam.report.adaptation import adapted_scenes
 
     rec = read_json(adapt_root / RECORD_FILE, "adaptation record")
+    theirs = adapted_scenes(rec)
+    ours = {m.get("scene_id") for c in res.cells for m in c.per_scene.values()} | {
+        str(Path(d).resolve()) for d in res.scene_dirs.values()
+    }
+    if res.scenes and not set(theirs) & ours:
+        raise InputError(
+            f"{adapt_root}: adapted on {', '.join(theirs)}, none of which is a scene of "
+            f"{res.root} ({', '.join(res.scenes)}); give the adaptation run made on this run's "
+            "labels"
+        )
+    return rec
+
+
+def adaptation_section(adapt_root: Path, res: Results, rec: dict) -> tuple[list[str], list[str]]:
+    """HTML and markdown of a ``mapsam adapt`` run: per scene the labels it trained on, the
+    source model and the adapted network on its validation frames; the figure; the same frames
+    side by side (``rec``: :func:`adaptation_record`). Images are also written into the run
+    folder."""
+    from mapsam.report.adaptation import adaptation_figure, examples_png, scene_table
+
     s = rec.get("summary", {})
     intro = (
         f"Recipe {rec.get('recipe', 'not recorded')} ({adapt_root}): the network adapted to each "
@@ -62,13 +82,13 @@ def adaptation_section(adapt_root: Path, out: Path) -> tuple[list[str], list[str
         )
     table = scene_table(rec)
     figure = adaptation_figure({rec.get("recipe", "adapted"): rec})
-    write_bytes(out / "adaptation.png", figure)
+    write_bytes(res.root / "adaptation.png", figure)
     body = ["<h2>Adaptation</h2>", f"<p>{html.escape(intro)}</p>", table.to_html(),
             _img(figure, "adaptation figure")]  # fmt: skip
     md = ["## Adaptation", "", intro, "", table.to_markdown(), "![adaptation](adaptation.png)", ""]
     examples = examples_png(adapt_root, rec)
     if examples is not None:
-        write_bytes(out / "adaptation_examples.png", examples)
+        write_bytes(res.root / "adaptation_examples.png", examples)
         note = "RGB | GT | source model | adapted network — per-frame mIoU in each title"
         body += ["<h3>Validation frames</h3>", f"<p class='note'>{note}</p>",
                  _img(examples, "validation frames before and after adapting")]  # fmt: skip
@@ -80,6 +100,7 @@ def write_report(run_root: str | Path, adapt_root: str | Path | None = None) -> 
     """``RUN/report.html`` and ``RUN/report.md``; with ``adapt_root`` (a ``mapsam adapt`` run on
     this run's labels) an adaptation section too."""
     res = load_results(run_root)
+    adapted = adaptation_record(Path(adapt_root), res) if adapt_root is not None else None
     tables = all_tables(res)
     body = [
         f"<h1>mapsam report: {html.escape(res.root.name)}</h1>",
@@ -129,7 +150,7 @@ def write_report(run_root: str | Path, adapt_root: str | Path | None = None) -> 
                 write_bytes(res.root / name, data)
                 md.append(f"### {title}\n\n![{title}]({name})\n")
     if adapt_root is not None:
-        adapt_body, adapt_md = adaptation_section(Path(adapt_root), res.root)
+        adapt_body, adapt_md = adaptation_section(Path(adapt_root), res, adapted)
         body += adapt_body
         md += adapt_md
     record = {"run": res.config, "experiment": res.experiment}

@@ -24,7 +24,7 @@ from torch import nn
 
 from mapsam import labels as nyu40
 from mapsam.errors import InputError
-from mapsam.io import atomic_path
+from mapsam.io import atomic_path, not_written
 from mapsam.segmentation.model import BACKBONES, build_model
 
 FORMAT = "mapsam-deeplabv3"
@@ -101,7 +101,19 @@ def save_checkpoint(
     # the temporary name is random, so the same network would give other bytes on every save
     # (and another sha256, which keys the labels a network made: a resumed run relabelled).
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        torch.save(obj, f)
+        try:
+            torch.save(obj, f)
+        except RuntimeError as e:  # torch's zip writer reports a full disk as a RuntimeError
+            raise not_written(path, str(e).splitlines()[0]) from None
+
+
+def is_mapsam_checkpoint(path: Path) -> bool:
+    """Whether ``path`` is a checkpoint in mapsam's own format (what mapsam may replace)."""
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # any file torch cannot read as weights is not one
+        return False
+    return isinstance(obj, dict) and obj.get("format") == FORMAT
 
 
 def read_file(path: str | Path, trusted: bool = False) -> Any:

@@ -62,6 +62,14 @@ class OnnxLabeler:
             shapes = [(i.name, i.shape) for i in inputs]
             raise InputError(f"{self.path}: expected one 4-D image input, found {shapes}")
         self.input_name = inputs[0].name
+        channels = inputs[0].shape[3] if cfg.layout == "nhwc" else inputs[0].shape[1]
+        if isinstance(channels, int) and channels != 3:
+            other = "nchw" if cfg.layout == "nhwc" else "nhwc"
+            raise InputError(
+                f"{self.path}: its input {inputs[0].shape} has {channels} channels where "
+                f"--layout {cfg.layout} puts the colour; it wants 3 (RGB): is it --layout "
+                f"{other}, or not an RGB model?"
+            )
         self.fixed_size = self._fixed_size(inputs[0].shape)
         self.device = self.session.get_providers()[0]
         self._nyu_of: list[int] | None = None
@@ -100,6 +108,12 @@ class OnnxLabeler:
         if out.ndim != 4 or out.shape[0] != 1:
             raise InputError(f"{self.path}: expected a 1xCxHxW score output, got {out.shape}")
         scores = out[0] if self.cfg.layout == "nchw" else np.moveaxis(out[0], -1, 0)
+        if not np.isfinite(scores).all():
+            raise InputError(
+                f"{self.path}: the network's output holds NaN or infinite scores "
+                f"({int((~np.isfinite(scores)).sum())} of {scores.size}); check --mean, --std "
+                "and --input-scale, or the model"
+            )
         if self._nyu_of is None:
             where = f"{self.path} output"
             self._nyu_of = channel_table(self.class_map, len(scores), where, Path(self.cfg.classes))

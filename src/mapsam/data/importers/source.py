@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mapsam.camera import check_intrinsics, parse_extrinsic
+from mapsam.camera import check_intrinsics, check_intrinsics_fit, parse_extrinsic
 from mapsam.config import option
 from mapsam.data.depth_check import common_scale, measurement_record
 from mapsam.data.depth_scale import DepthView, choose_pairs, measure_depth_factor
@@ -200,6 +200,10 @@ def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> d
         "depth_to_color": None if source.depth_to_color is None else source.depth_to_color.tolist(),
         **source.info,
     }
+    first = load(ids[0])  # the intrinsics against the images, before a file is written
+    h, w = first.rgb.shape[:2]
+    check_intrinsics_fit(first.K_color, (w, h), f"{source.path}: colour intrinsics")
+    check_intrinsics_fit(first.K_depth, first.depth.shape[::-1], f"{source.path}: depth intrinsics")
     staging = out.parent / f".{out.name}.importing"
     if staging.exists():
         shutil.rmtree(staging)
@@ -211,8 +215,16 @@ def write_scene(source: ImportSource, out: str | Path, opts: ImportOptions) -> d
             depth_to_color=source.depth_to_color,
             label_space=source.label_space,
         )
+        tracked = 0
         for i in progress(ids, f"import {source.format}"):
-            writer.write(load(i))
+            frame = load(i)
+            tracked += frame.has_valid_pose
+            writer.write(frame)
+        if not tracked:  # every later command would refuse the scene
+            raise InputError(
+                f"{source.path}: none of the {len(ids)} frames has a valid (finite, rigid) "
+                "pose, so no stage could use the scene; nothing was written"
+            )
         if out.is_dir():
             out.rmdir()
         os.replace(staging, out)
