@@ -27,6 +27,7 @@ from mapsam.io import TEMP_PREFIX, write_image
 from mapsam.mapping import SemanticMap
 from mapsam.output_folder import LOCK_FILE, MARKER_FILE, FolderLock, claim, owned_folder
 from mapsam.pipeline.config import RunConfig
+from mapsam.pipeline.layout import RUN_RECORD
 
 SRC = str(Path(__file__).resolve().parents[2] / "src")
 
@@ -112,8 +113,8 @@ def test_a_folder_is_claimed_only_when_new_empty_or_marked(tmp_path):
         claim(tmp_path / "new", "segment")
     legacy = tmp_path / "legacy"
     legacy.mkdir()
-    (legacy / "config.json").write_text("{}")
-    claim(legacy, "run", legacy_record="config.json")
+    (legacy / "config.json").write_text('{"scenes": [], "frames": {}, "network": {}, "map": {}}')
+    claim(legacy, "run", legacy_record=RUN_RECORD)
     assert (legacy / MARKER_FILE).is_file()
 
 
