@@ -758,3 +758,33 @@ def test_a_second_round_labels_with_the_adapted_network_and_resumes(inputs, tmp_
     a = load_checkpoint(tmp_path / "whole" / MODELS_DIR / "target_0.pt")
     b = load_checkpoint(tmp_path / "killed" / MODELS_DIR / "target_0.pt")
     assert _same_weights(a.bn_domains["target_0"], b.bn_domains["target_0"])
+
+
+def test_a_rerun_on_changed_labels_or_images_trains_the_scene_again(inputs, tmp_path, capsys):
+    """adapt's resume key holds what a scene trained on by content: a rerun after its labels
+    or its colour images changed trains it again, and one on the same inputs is a cache."""
+    from mapsam.io import read_rgb, write_image
+
+    scenes, _, labels_run, ckpt = inputs
+    scene = Path(shutil.copytree(scenes[0], tmp_path / "target_0"))
+    labels = Path(shutil.copytree(labels_run, tmp_path / "labels"))
+    cfg = AdaptConfig(labels_from=labels, scene=SceneConfig(size=SIZE),
+                      train=TrainConfig(epochs=1, batch_size=4, device="cpu"))  # fmt: skip
+    run = tmp_path / "run"
+
+    def adapted() -> dict[str, torch.Tensor]:
+        capsys.readouterr()
+        adapt_sequence([scene], ckpt, run, cfg)
+        return load_checkpoint(run / "models" / "target_0.pt").bn_domains["target_0"]
+
+    first = adapted()
+    assert all(torch.equal(first[k], v) for k, v in adapted().items())
+    assert "changed since" not in capsys.readouterr().err
+    write_labels(labels / "target_0" / "refined", 0, np.full((48, 64), 1, np.uint8))
+    relabelled = adapted()
+    assert "trained on labels that changed since; training again" in capsys.readouterr().err
+    assert any(not torch.equal(first[k], v) for k, v in relabelled.items())
+    image = scene / "color" / "3.png"
+    write_image(image, 255 - read_rgb(image))
+    adapted()
+    assert "trained on images that changed since; training again" in capsys.readouterr().err

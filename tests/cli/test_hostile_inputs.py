@@ -217,6 +217,19 @@ def adapt_with_pipeline_config(text: str) -> Callable[[World, str], list]:
     return make
 
 
+def broken_pseudo(how: str) -> Callable[[World, str], list]:
+    """refine of S on a copy of the run's pseudo-labels with frame 6 broken."""
+
+    def make(world: World, name: str) -> list:
+        pseudo = Path(shutil.copytree(world.run / "S" / "pseudo_5cm", world.case_dir(name) / "p"))
+        labels = np.full((120, 160) if how == "label-200" else (120, 120), 1, np.uint8)
+        labels[0, 0] = 200 if how == "label-200" else 1
+        write_image(pseudo / "6.png", labels)
+        return ["refine", world.scene, "--pseudo", pseudo, "--out", pseudo.parent / "r"]
+
+    return make
+
+
 def evaluate_args(world: World, out: Path) -> list:
     return ["evaluate", world.scene, "--checkpoint", world.ckpt, "--out", out, "--size", SIZE,
             "--device", "cpu"]  # fmt: skip
@@ -556,6 +569,16 @@ CASES: list[tuple[str, Callable[[World, str], list], int, str]] = [
         ],
         2,
         "--other-scene",
+    ),
+    # issue 44, 11: every input is checked before the first byte is written
+    ("refine-pseudo-label-200", broken_pseudo("label-200"), 2, "6.png: label ids must lie in"),
+    ("refine-pseudo-square", broken_pseudo("square"), 2, "differ in aspect ratio"),
+    ("run-sam-size-square", lambda w, n: w.run_args("--sam-size", "10x10"), 2, "--sam-size"),
+    (
+        "run-labels-from-another-scene",
+        lambda w, n: w.run_args("--labels-from", w.run / "S" / "deeplab", scene=w.other),
+        2,
+        "deeplab: labels of another scene (S, id trajectory:",
     ),
     # issue 44, 12: a JSON file that holds no object is named, not a traceback
     (

@@ -258,6 +258,36 @@ def test_a_rerun_with_new_settings_never_leaves_old_metrics(tiny_inputs, clean_r
     assert main(["report", str(run)]) == 2
 
 
+def test_a_rerun_recomputes_stage_files_edited_or_replaced_since(tiny_inputs, clean_run,
+                                                                tmp_path, capsys):  # fmt: skip
+    """A stage file that is not what its stage wrote (an edited label, another map in map.npz)
+    is computed again, and the run scores what the stages make, not the edit."""
+    scene, ckpt = tiny_inputs
+    run = tmp_path / "run"
+    shutil.copytree(clean_run[0], run)
+    out = SceneRun(run, scene.name)
+    refined = out.refined(0.1, RefineConfig(), SIZE)
+    edited = {out.deeplab / "3.png": None, refined / "6.png": None, out.map(0.1) / "map.npz": None}
+    for path in edited:
+        edited[path] = path.read_bytes()
+    for path in (out.deeplab / "3.png", refined / "6.png"):
+        labels = read_single_channel(path, (np.uint8,), "labels")
+        write_image(path, np.where(labels == 1, 2, 1).astype(np.uint8))
+    other = tmp_path / "other.npz"  # another scene's map in its place
+    write_tiny_scene(tmp_path / "o", n=4)
+    argv = ["map", str(tmp_path / "o"), "--labels", "none", "--voxel", "0.1", "--out", str(other)]
+    assert main(argv) == 0
+    shutil.copy(other, out.map(0.1) / "map.npz")
+    capsys.readouterr()
+    again = run_pipeline([scene], run, config(ckpt))
+    err = capsys.readouterr().err
+    assert err.count("differ from what mapsam wrote") == 3, err
+    for path, data in edited.items():
+        assert path.read_bytes() == data, f"{path.name} is what the stage makes again"
+    assert again["scenes"][scene.name]["evaluation"] == clean_run[1]["scenes"][scene.name][
+        "evaluation"]  # fmt: skip
+
+
 def test_the_scene_by_a_relative_path_is_the_same_run(tiny_inputs, clean_run, tmp_path,
                                                      monkeypatch, capsys):  # fmt: skip
     scene, ckpt = tiny_inputs
@@ -410,3 +440,23 @@ def test_bench_loop_labels_again_without_the_encoder(tiny_inputs, capsys):
     assert warm["gain"] == cold["gain"] and warm["prompts_per_frame"] == cold["prompts_per_frame"]
     assert set(cold["seconds"]) == {"segment", "integrate", "render", "refine"}
     assert 0 < cold["label_cpu_utilisation_pct"] <= 100 and result["warm_over_cold"] > 0
+
+
+def test_a_stage_command_rerun_into_its_folder_leaves_only_its_own_frames(tiny_inputs, tmp_path,
+                                                                          clean_run):  # fmt: skip
+    """`segment` and `render` into a folder they wrote before with other settings replace every
+    frame: none of the earlier command's is left for `run --labels-from` to mix in."""
+    scene, ckpt = tiny_inputs
+    seg = tmp_path / "seg"
+    common = ["--checkpoint", str(ckpt), "--size", "80x60", "--device", "cpu", "--out", str(seg)]
+    assert main(["segment", str(scene), *common]) == 0
+    assert len(list(seg.glob("*.png"))) == 10
+    assert main(["segment", str(scene), *common, "--every", "4"]) == 0
+    assert sorted(int(p.stem) for p in seg.glob("*.png")) == [0, 4, 8]
+    assert sorted(int(p.stem) for p in (seg / "confidence").glob("*.png")) == [0, 4, 8]
+    assert json.loads((seg / "segment.json").read_text())["removed_frames"] == 7
+    smap = SceneRun(clean_run[0], scene.name).map(0.1) / "map.npz"
+    pseudo = tmp_path / "pseudo"
+    render = ["render", str(smap), str(scene), "--out", str(pseudo), "--size", "80x60"]
+    assert main(render) == 0 and main([*render, "--every", "5"]) == 0
+    assert sorted(int(p.stem) for p in pseudo.glob("*.png")) == [0, 5]

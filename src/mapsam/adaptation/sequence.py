@@ -42,9 +42,9 @@ from mapsam.adaptation.record import agreement, score, score_teacher, summarize
 from mapsam.adaptation.replay import mixed_plan, replay_pool
 from mapsam.adaptation.weight_merge import merge_state
 from mapsam.config import to_dict
-from mapsam.data.fingerprint import scene_id
+from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, scene_id
 from mapsam.data.label_folder import label_path
-from mapsam.data.scannet import Scene
+from mapsam.data.scannet import COLOR_DIR, Scene
 from mapsam.data.selection import select_frames, split_valid
 from mapsam.device import pick_device, seed_everything
 from mapsam.errors import InputError
@@ -63,7 +63,12 @@ from mapsam.segmentation.bn_domains import (
     train_domain_only,
     using_bn,
 )
-from mapsam.segmentation.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from mapsam.segmentation.checkpoint import (
+    Checkpoint,
+    load_checkpoint,
+    read_file,
+    save_checkpoint,
+)
 from mapsam.segmentation.config import TrainConfig
 from mapsam.segmentation.dataset import LabelledFrame, SegmentationDataset, scene_frames
 from mapsam.segmentation.model import image_batches
@@ -309,6 +314,8 @@ def adapt_scene(
         }
         if r:
             run_record["round"] = r + 1
+        run_record.update(trained_on(scene, label_dir, target))
+        drop_if_stale(target, run_record)
         routing = None
         if per_domain and pool:  # replay frames keep their own domain's statistics
             stored = {SOURCE: run.source_bn, **run.domain_bn}
@@ -385,6 +392,40 @@ def adapt_scene(
                        {domain: adapted_bn} if adapted_bn else {}).relative_to(run.root)
         )  # fmt: skip
     return step, current, checkpoint_path(run.root, k, scene.name, cfg.rounds - 1)
+
+
+CONTENT_KEYS = ("labels_content", "images_content")
+"""What a scene's training checkpoint records of what it was trained on, by content."""
+
+
+def trained_on(scene: Scene, label_dir: Path, checkpoint: Path) -> dict[str, str]:
+    """The content digests of the labels and the colour images a scene trains on: part of its
+    checkpoint's key, so that a rerun on labels or images that changed trains again."""
+    cache = checkpoint.parent / f".{checkpoint.stem}{HASH_CACHE}"
+    return {
+        "labels_content": hashed_digest(label_dir),
+        "images_content": hashed_digest(scene.root / COLOR_DIR, cache),
+    }
+
+
+def drop_if_stale(checkpoint: Path, record: dict[str, Any]) -> None:
+    """Delete ``checkpoint`` (this run's own file) when it was trained on other labels or
+    images than ``record`` names, so that the scene trains again instead of reporting the new
+    labels' scores beside a network taught by the old ones. A checkpoint from before these
+    digests were kept resumes as before."""
+    if not checkpoint.is_file():
+        return
+    saved = read_file(checkpoint).get("config", {})
+    stale = [k for k in CONTENT_KEYS if k in saved and saved[k] != record[k]]
+    if not stale:
+        if not all(k in saved for k in CONTENT_KEYS):
+            for k in CONTENT_KEYS:
+                record.pop(k)
+        return
+    what = " and ".join(k.split("_")[0] for k in stale)
+    print(f"notice: {checkpoint}: trained on {what} that changed since; training again",
+          file=sys.stderr)  # fmt: skip
+    checkpoint.unlink()
 
 
 def adapt_sequence(

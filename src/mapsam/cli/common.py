@@ -71,16 +71,10 @@ def check_folder_scene(folder, scene, other_scene: bool, flag: str) -> None:
 
     from mapsam.data.fingerprint import scene_id
     from mapsam.errors import InputError
-    from mapsam.io import read_json
-    from mapsam.pipeline.layout import METRICS_FILE, SEGMENT_RECORD
+    from mapsam.pipeline.reused_labels import folder_record
 
     folder = Path(folder)
-    made_of = None
-    for record in (folder / SEGMENT_RECORD, folder / "render.json", folder.parent / METRICS_FILE):
-        if record.is_file():
-            made_of = read_json(record, "label folder record").get("scene_id")
-            if made_of:
-                break
+    made_of = folder_record(folder).get("scene_id")
     here = scene_id(scene)
     if made_of and made_of != here and not other_scene:
         raise InputError(

@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.cli.common import check_folder_scene
     from mapsam.config import from_args, to_dict
     from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, stat_digest
-    from mapsam.data.label_folder import CONFIDENCE_DIR, frame_ids
+    from mapsam.data.label_folder import CONFIDENCE_DIR, frame_ids, label_path, read_labels
     from mapsam.data.scannet import COLOR_DIR, Scene
     from mapsam.errors import InputError
     from mapsam.io import write_json
@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.refinement.backends import build_sam
     from mapsam.refinement.config import RefineConfig, SamConfig, preset_string
     from mapsam.refinement.embedding_cache import open_cache
+    from mapsam.refinement.refiner import check_same_aspect
 
     cfg = from_args(RefineConfig, args)
     options = cfg.options()
@@ -72,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted(set(frames) - set(scene.frame_ids))
     if unknown:
         raise InputError(f"{pseudo}: frames {unknown[:5]} are not in scene {scene.root}")
+    for i in frames:  # every input checked before the folder is made
+        labels = read_labels(pseudo, i)
+        check_same_aspect(
+            scene.color_size, labels.shape[::-1], f"{label_path(pseudo, i)} vs colour"
+        )
     out = Path(args.out)
     confidence = Path(args.confidence) if args.confidence else None
     with owned_folder(out, "refine"):

@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     with owned_folder(out, "render"):
         smap = SemanticMap.load(args.map, device, threads=stage.map_threads)  # once locked
         summary = stages.render(scene, sel.frames, out, render_cfg, smap, Tally(), args.depth)
+        stale = stages.remove_other_frames(out, sel.frames, stages.rendered_files(out))
         seconds = summary["seconds"]
         record = {
             "map": str(args.map),
@@ -96,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
             "every": stage.every,
             **to_dict(render_cfg),
             "frames": len(sel.frames),
+            "removed_frames": len(stale),
             "skipped_pose": len(sel.skipped_pose),
             "hit_fraction": summary["hit_fraction"],
             "labelled_fraction": summary["labelled_fraction"],

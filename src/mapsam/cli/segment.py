@@ -90,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.camera import format_size
     from mapsam.cli.common import open_scene
     from mapsam.config import from_args
-    from mapsam.data.fingerprint import scene_id
+    from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, scene_id
+    from mapsam.data.scannet import COLOR_DIR
     from mapsam.data.selection import SelectionConfig, require_frames, select_frames
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
@@ -108,13 +109,16 @@ def run(args: argparse.Namespace) -> int:
     with owned_folder(out, "segment"):
         labeler, about = load(args, scene)  # once locked: a second segment here stops at once
         seconds = stages.segment(scene, frames, out, labeler, Tally())["seconds"]
+        stale = stages.remove_other_frames(out, frames, stages.labelled_files(out))
         summary = {
             **about,
             "working_size": format_size(scene.working_size),
             "every": every,
             "scene": str(scene.root),
             "scene_id": scene_id(scene),
+            "colour": hashed_digest(scene.root / COLOR_DIR, out / HASH_CACHE),
             "frames": len(frames),
+            "removed_frames": len(stale),
             "seconds": seconds,
             "frames_per_second": len(frames) / seconds if seconds > 0 else None,
             **score(scene, frames, out),

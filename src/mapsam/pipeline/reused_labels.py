@@ -17,8 +17,20 @@ from mapsam.data.label_folder import confidence_path, label_path, read_labels
 from mapsam.data.scannet import Scene
 from mapsam.errors import InputError
 from mapsam.io import read_json
-from mapsam.pipeline.layout import SEGMENT_RECORD
+from mapsam.pipeline.layout import METRICS_FILE, SEGMENT_RECORD
 from mapsam.pipeline.stage_dir import StageDir
+
+
+def folder_record(folder: Path) -> dict:
+    """What made a label folder, from its record: ``segment.json`` (segment, import-labels),
+    ``render.json`` (render), or, for a run's stage folder, the scene's ``metrics.json`` one
+    level up; empty when none names a scene."""
+    for record in (folder / SEGMENT_RECORD, folder / "render.json", folder.parent / METRICS_FILE):
+        if record.is_file():
+            made = read_json(record, "label folder record")
+            if made.get("scene_id"):
+                return made
+    return {}
 
 
 def labels_folder(root: Path, scene_name: str) -> Path:
@@ -27,9 +39,10 @@ def labels_folder(root: Path, scene_name: str) -> Path:
     return per_scene if per_scene.is_dir() else Path(root)
 
 
-def reused_labels(root: Path, scene: Scene, ids: list[int]) -> StageDir:
+def reused_labels(root: Path, scene: Scene, ids: list[int], colour: str | None = None) -> StageDir:
     """The label folder for ``scene`` as a stage, after checking it covers ``ids`` at the
-    scene's working size."""
+    scene's working size and, when both are known, was made of the scene's colour images as
+    they are now (``colour``: their content digest)."""
     folder = labels_folder(root, scene.name)
     if not folder.is_dir():
         raise InputError(f"--labels-from {root}: folder not found")
@@ -40,12 +53,16 @@ def reused_labels(root: Path, scene: Scene, ids: list[int]) -> StageDir:
             f"{len(ids)} frames missing; run `mapsam segment` with the same --size and --every 1)"
         )
     size = format_size(scene.working_size)
-    record = folder / SEGMENT_RECORD
-    made = read_json(record, "segment record") if record.exists() else {}
+    made = folder_record(folder)
     if made.get("scene_id") not in (None, scene_id(scene)):
         raise InputError(
             f"{folder}: labels of another scene ({made.get('scene', 'id ' + made['scene_id'])}, "
             f"id {made['scene_id']}); {scene.root} is id {scene_id(scene)}: segment this scene"
+        )
+    if colour is not None and made.get("colour") not in (None, colour):
+        raise InputError(
+            f"{folder}: labels of {scene.root}'s colour images as they were when `mapsam "
+            "segment` ran; the images changed since: segment the scene again"
         )
     written = made.get("working_size")
     shape = read_labels(folder, ids[0]).shape if ids else None

@@ -14,8 +14,8 @@ from typing import Any
 
 from mapsam.camera import format_size
 from mapsam.config import to_dict
-from mapsam.data.fingerprint import HASH_CACHE, SceneFingerprint, scene_id
-from mapsam.data.scannet import Scene
+from mapsam.data.fingerprint import HASH_CACHE, SceneFingerprint, hashed_digest, scene_id
+from mapsam.data.scannet import COLOR_DIR, Scene
 from mapsam.data.selection import require_frames, select_frames
 from mapsam.data.voxel_choice import AUTO, VoxelChoice, resolve_voxel, scene_voxel_choice
 from mapsam.device import pick_device, seed_everything
@@ -38,6 +38,7 @@ from mapsam.pipeline.layout import (
 from mapsam.pipeline.reused_labels import reused_labels
 from mapsam.pipeline.stage_dir import StageDir, check_stage_folder, params_key
 from mapsam.refinement.config import preset_string
+from mapsam.refinement.refiner import check_same_aspect
 
 
 @dataclass
@@ -70,7 +71,15 @@ def check_scenes(scene_dirs: list[Path], cfg: RunConfig) -> list[Scene]:
         raise InputError(f"scene folder names must be unique within a run, got {names}")
     scenes = [cfg.frames.open(d) for d in scene_dirs]
     for scene in scenes:
-        scene.check_files(require_frames(scene, select_frames(scene, read_gt=False)).frames)
+        frames = require_frames(scene, select_frames(scene, read_gt=False)).frames
+        scene.check_files(frames)
+        if cfg.refine.sam_size:  # SAM sees the pseudo-label's picture, at most rescaled
+            check_same_aspect(tuple(cfg.refine.sam_size), scene.working_size, "--sam-size")
+        if cfg.network.labels_from is not None:  # another scene's or stale labels: refused now
+            ids = sorted({*frames[:: cfg.frames.every], *frames[:: cfg.frames.integrate_every]})
+            reused_labels(
+                cfg.network.labels_from, scene, ids, hashed_digest(scene.root / COLOR_DIR)
+            )
     return scenes
 
 
@@ -149,7 +158,7 @@ def run_scene(
     device = pick_device(cfg.network.device)
 
     if cfg.network.labels_from is not None:
-        seg = reused_labels(cfg.network.labels_from, scene, segment_ids)
+        seg = reused_labels(cfg.network.labels_from, scene, segment_ids, fingerprint.color)
         timings: dict[str, Any] = {"segment": {"reused": str(seg.path), "frames_computed": 0}}
     else:
         seg = StageDir(
@@ -179,6 +188,7 @@ def run_scene(
             "map": to_dict(cfg.map),
             "frames": integrate_ids,
         },
+        files=[out.map(voxel) / MAP_FILE, out.map(voxel) / MESH_FILE],
     )
     smap_cache: dict[str, Any] = {}
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -126,18 +127,23 @@ class Tally:
 
 
 class StageDir:
-    """``frame_files(i)`` lists the files a per-frame stage writes for frame ``i``."""
+    """``frame_files(i)`` lists the files a per-frame stage writes for frame ``i``; ``files``
+    those of a stage that writes one result (a map). Reuse checks content: a file edited or
+    replaced since the stage recorded it is computed again (its frame, or the whole stage)."""
 
     def __init__(
         self,
         path: str | Path,
         params: dict[str, Any],
         frame_files: Callable[[int], Iterable[Path]] | None = None,
+        files: Iterable[Path] = (),
     ) -> None:
         self.path = Path(path)
         self.params = params
         self.key = params_key(params)
         self.frame_files = frame_files
+        self.files = list(files)
+        self._changed: list[Path] | None = None
         self._state: dict[str, Any] | None = None
         self._done: set[int] = set()  # frames computed under these parameters
         self._written: set[int] = set()  # frames whose files mapsam wrote here, any parameters
@@ -150,8 +156,14 @@ class StageDir:
     @property
     def complete(self) -> bool:
         if self._state is None:
-            return is_complete(self.path, self.key)
+            return is_complete(self.path, self.key) and not self.changed()
         return bool(self._state["complete"])
+
+    def changed(self) -> list[Path]:
+        """The files of this complete stage that differ from what it recorded (hashed once)."""
+        if self._changed is None:
+            self._changed = changed_files(self.path) if is_complete(self.path, self.key) else []
+        return self._changed
 
     def begin(self) -> bool:
         """Prepare the folder; returns True when the stage is already complete (nothing to do)."""
@@ -159,7 +171,10 @@ class StageDir:
         if rec is not None and rec.get("key") == self.key:
             self._state = rec
             self._done, self._written = set(rec.get("done", [])), set(rec.get("written", []))
-            return bool(rec.get("complete"))
+            changed = self.changed()
+            if changed:
+                self._redo(changed)
+            return bool(self._state["complete"])
         if rec is None:
             check_stage_folder(self.path)
         make_dirs(self.path)
@@ -174,6 +189,24 @@ class StageDir:
         }
         self._write()
         return False
+
+    def _redo(self, changed: list[Path]) -> None:
+        """Mark what ``changed`` belongs to as not computed: its frames, or every frame when a
+        stage-wide file changed; say so."""
+        names = {p.name for p in changed}
+        if self.frame_files is None or names & {p.name for p in self.files}:
+            self._done = set()
+        else:
+            changed_set = set(changed)
+            self._done = {i for i in self._done if not changed_set & set(self.frame_files(i))}
+        self._state["complete"] = False
+        shown = ", ".join(sorted(names)[:3]) + (" ..." if len(names) > 3 else "")
+        print(
+            f"notice: {self.path}: {len(changed)} file(s) differ from what mapsam wrote "
+            f"({shown}: edited or replaced since); computing them again",
+            file=sys.stderr,
+        )
+        self._write()
 
     def _write(self) -> None:
         self._state.update(done=sorted(self._done), written=sorted(self._written))
@@ -215,8 +248,11 @@ class StageDir:
                     f.unlink(missing_ok=True)
             kept = [f for i in sorted(self._done) for f in self.frame_files(i)
                     if f.suffix != ".json" and f.exists()]  # fmt: skip
-            self._state["content"] = {str(f.relative_to(self.path)): file_blake2b(f) for f in kept}
-        self._written = set(self._done)
+        else:
+            kept = []
+        kept += [f for f in self.files if f.exists()]
+        self._state["content"] = {str(f.relative_to(self.path)): file_blake2b(f) for f in kept}
+        self._written, self._changed = set(self._done), []
         self._state.update(complete=True, summary=summary or {})
         self._write()
         return self._state["summary"]

@@ -12,7 +12,7 @@ seen, and the bytes written are the same.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -59,6 +59,18 @@ def rendered_files(folder: Path) -> Callable[[int], list[Path]]:
 def refined_files(folder: Path) -> Callable[[int], list[Path]]:
     """The files of one frame of a refine stage: labels and the prompt record."""
     return lambda i: [label_path(folder, i), record_path(folder, i)]
+
+
+def remove_other_frames(folder: Path, kept: Iterable[int], files: Callable[[int], list[Path]]):
+    """Delete the frames of an owned label folder that this command did not write (an earlier
+    command's, with another model, map or frame choice), so that the folder holds one
+    command's labels, never a mix. Returns the frames removed."""
+    kept = set(kept)
+    stale = sorted({int(p.stem) for p in Path(folder).glob("*.png") if p.stem.isdigit()} - kept)
+    for i in stale:
+        for f in files(i):
+            f.unlink(missing_ok=True)
+    return stale
 
 
 def cached(stage: StageDir, ids: list[int], work: Callable[[list[int]], dict]) -> dict:
