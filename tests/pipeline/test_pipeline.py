@@ -293,6 +293,7 @@ def test_the_scene_by_a_relative_path_is_the_same_run(tiny_inputs, clean_run, tm
     scene, ckpt = tiny_inputs
     run = tmp_path / "run"
     shutil.copytree(clean_run[0], run)
+    run_pipeline([scene], run, config(ckpt))  # an earlier test may have run other settings here
     monkeypatch.chdir(scene.parent)
     capsys.readouterr()
     run_pipeline([Path(scene.name)], run, config(ckpt))

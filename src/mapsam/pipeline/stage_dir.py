@@ -205,8 +205,7 @@ class StageDir:
             f"notice: {self.path}: {len(changed)} file(s) differ from what mapsam wrote "
             f"({shown}: edited or replaced since); computing them again",
             file=sys.stderr,
-        )
-        self._write()
+        )  # stage.json is rewritten as the frames are: until then it describes what is there
 
     def _write(self) -> None:
         self._state.update(done=sorted(self._done), written=sorted(self._written))
