@@ -200,13 +200,13 @@ def test_mesh_is_a_labelled_ply_that_trimesh_opens(room_map, tmp_path):
     assert loaded.face_normals[floor, 2].mean() > 0.9  # faces look into the free space
     present = set(np.unique(mesh.labels)) - {0}
     assert {nyu40.ID["wall"], nyu40.ID["floor"], nyu40.ID["table"]} <= present
-    # mapsam reads its own mesh back, confidence (quantised to 1/255) included.
+    # mapsam reads its own mesh back, confidence (quantised to 1/65535) included.
     back = Mesh.read_ply(tmp_path / "mesh.ply")
     np.testing.assert_array_equal(back.vertices, mesh.vertices)
     np.testing.assert_array_equal(back.faces, mesh.faces)
     np.testing.assert_array_equal(back.labels, mesh.labels)
     assert 0.5 < mesh.confidence.mean() <= 1
-    np.testing.assert_allclose(back.confidence, mesh.confidence, atol=0.5 / 255 + 1e-6)
+    np.testing.assert_allclose(back.confidence, mesh.confidence, atol=0.5 / 65535 + 1e-6)
     cut = tmp_path / "cut.ply"
     cut.write_bytes((tmp_path / "mesh.ply").read_bytes()[:-100])
     with pytest.raises(InputError, match=r"cut\.ply: not a mesh mapsam wrote, or cut short"):

@@ -24,7 +24,10 @@ from mapsam.mapping.semantics import MeasurementModel
 PLY_VERTEX = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
               ("blue", "u1"), ("label", "u1")]  # fmt: skip
 PLY_FACE = [("n", "u1"), ("v", "<i4", (3,))]
-_PLY_TYPE = {"<f4": "float", "|u1": "uchar"}
+_PLY_TYPE = {"<f4": "float", "|u1": "uchar", "<u2": "ushort"}
+CONFIDENCE_SCALE = 65535
+"""A vertex's posterior is stored in 1/65535ths: the fused posterior sits near 1, where a
+byte's 1/255 would tell 0.996 from 1 and nothing finer."""
 CHUNK_BLOCKS = 8
 """Blocks per chunk edge: 8 blocks of 8 voxels make a 65^3 sample grid (1 MiB of float32)."""
 
@@ -48,16 +51,16 @@ class Mesh:
         return nyu40.PALETTE[self.labels]
 
     def write_ply(self, path: str | Path) -> None:
-        """Binary PLY with per-vertex colour, label and confidence (0-255) when known (trimesh,
+        """Binary PLY with per-vertex colour, label and confidence (0-65535) when known (trimesh,
         Open3D, MeshLab read it)."""
-        extra = [] if self.confidence is None else [("confidence", "u1")]
+        extra = [] if self.confidence is None else [("confidence", "<u2")]
         vertex = np.empty(len(self.vertices), dtype=PLY_VERTEX + extra)
         vertex["x"], vertex["y"], vertex["z"] = self.vertices.T
         colors = self.colors
         vertex["red"], vertex["green"], vertex["blue"] = colors.T
         vertex["label"] = self.labels
         if self.confidence is not None:
-            vertex["confidence"] = np.round(np.clip(self.confidence, 0, 1) * 255)
+            vertex["confidence"] = np.round(np.clip(self.confidence, 0, 1) * CONFIDENCE_SCALE)
         face = np.empty(len(self.faces), dtype=PLY_FACE)
         face["n"] = 3
         face["v"] = self.faces
@@ -93,7 +96,10 @@ class Mesh:
             counts = {ln.split()[1]: int(ln.split()[2]) for ln in lines if ln.startswith("element")}
             names = [ln.split()[-1] for ln in lines if ln.startswith("property ")]
             names = names[: names.index("vertex_indices")]
-            dtype = PLY_VERTEX + ([("confidence", "u1")] if "confidence" in names else [])
+            types = [ln.split()[1] for ln in lines if ln.startswith("property ")][: len(names)]
+            scale = {"uchar": 255, "ushort": CONFIDENCE_SCALE}.get(types[-1], 0)
+            conf = {255: "u1", CONFIDENCE_SCALE: "<u2"}.get(scale)
+            dtype = PLY_VERTEX + ([("confidence", conf)] if "confidence" in names else [])
             if (
                 end < 0
                 or lines[1] != "format binary_little_endian 1.0"
@@ -106,7 +112,7 @@ class Mesh:
         except (ValueError, KeyError, IndexError) as e:
             raise InputError(f"{path}: not a mesh mapsam wrote, or cut short ({e})") from e
         verts = np.stack([vertex["x"], vertex["y"], vertex["z"]], 1).astype(np.float32)
-        conf = vertex["confidence"] / np.float32(255) if "confidence" in names else None
+        conf = vertex["confidence"] / np.float32(scale) if "confidence" in names else None
         return cls(verts, face["v"].astype(np.int32), vertex["label"].copy(), conf)
 
 
