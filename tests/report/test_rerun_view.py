@@ -52,6 +52,10 @@ def test_view_refusals_name_the_problem(plane_run, tmp_path, capsys, monkeypatch
     assert main(["view", str(run), "--scene", "nope", "--save", str(tmp_path / "a.rrd")]) == 2
     assert "no scene nope" in capsys.readouterr().err
     assert not (tmp_path / "a.rrd").exists()
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(run)]) == 2  # no --save and no screen: says what to do
+    assert "no screen to show the Rerun viewer on" in capsys.readouterr().err
     from mapsam.report import rerun_log
 
     monkeypatch.setitem(sys.modules, "rerun", None)

@@ -19,6 +19,8 @@ on the ``frame`` timeline (the frame id; the stream position online).
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +60,17 @@ class RerunLog:
         if save is not None:
             self.rec.save(str(self._files.enter_context(atomic_path(save))))
         else:
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                raise InputError(
+                    "no screen to show the Rerun viewer on (neither DISPLAY nor WAYLAND_DISPLAY "
+                    "is set); give --save FILE.rrd and open it later with `rerun FILE.rrd`"
+                )
+            # the viewer ships in the same environment's bin/, which need not be on PATH
+            here = str(Path(sys.executable).parent)
+            if here not in os.environ.get("PATH", "").split(os.pathsep):
+                os.environ["PATH"] = here + os.pathsep + os.environ.get("PATH", "")
             try:
                 self.rec.spawn()
             except Exception as e:  # rerun raises its own errors when no viewer can start
@@ -132,8 +145,14 @@ class RerunLog:
 
     def __exit__(self, *exc: object) -> None:
         """Flush and close; a saved recording takes its name only now, and only if complete."""
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        except RuntimeError as e:  # a spawned viewer that never connected
+            self._files.__exit__(*exc)
+            raise InputError(
+                f"the Rerun viewer did not take the recording ({e}); give --save FILE.rrd"
+            ) from None
         self._files.__exit__(*exc)
 
 
