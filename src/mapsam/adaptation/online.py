@@ -363,6 +363,9 @@ class OnlineLoop:
                 st.keyframe_live_miou = 100 * self._keyframe_confusion.miou
 
     def _start_round(self) -> None:
+        # A round that finished since this push began goes live first: the next one's result
+        # would otherwise replace it unseen.
+        self._swap_in()
         self._since_round = 0
         self.status.rounds_started += 1
         samples = list(self.buffer)
