@@ -105,6 +105,9 @@ def rgb_for(labels: np.ndarray) -> np.ndarray:
 
 
 def run(pseudo, respond, **cfg_fields):
+    # The image here is the pseudo-label's palette, in which every relabelled pixel looks like
+    # its old class: the colour check (tested in test_colour_support.py) would undo them all.
+    cfg_fields.setdefault("guard_colour", None)
     seg = ScriptedSegmenter(respond)
     if hasattr(respond, "state"):
         respond.state["pseudo"] = pseudo
@@ -496,7 +499,7 @@ def test_guard_rim_counts_pseudo_label_pixels_at_another_sam_size():
         return np.kron(table[int(np.kron(pseudo, twice)[y, x])], twice).astype(bool), 0.9
 
     cfg = RefineConfig(preset="erd", sam_size=(80, 80), guard_rim=3)
-    res = refine_image(ScriptedSegmenter(respond), rgb_for(np.kron(pseudo, twice)), pseudo, cfg)
+    res = refine_image(ScriptedSegmenter(respond), rgb_for(np.kron(truth, twice)), pseudo, cfg)
     np.testing.assert_array_equal(res.labels, truth)
 
 

@@ -88,7 +88,13 @@ def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
     assert result["size"] == "native" and per["size"] == "160x120"  # the scene's own size
     assert result["warnings"] == [] and min(per["changed_pixels"].values()) > 0
     for degradation in ("down16", "dilate10"):
-        assert set(per[degradation]) == {"degraded", "off", "guard_share=0.25"}
+        assert set(per[degradation]) == {
+            "degraded",
+            "off",
+            "colour",
+            "guard_share=0.25",
+            "guard_share=0.25+colour",
+        }
         degraded = per[degradation]["degraded"]
         assert degraded["coverage"] == 100 and degraded["ignore"] == degraded["miss"] < 100
         summary = result["summary"][degradation]["guard_share=0.25"]

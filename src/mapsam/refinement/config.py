@@ -169,6 +169,13 @@ class RefineConfig:
         "rim this many pseudo-label pixels deep (none: off)",
     )
 
+    guard_colour: float | None = option(
+        0.025,
+        "colour check: a pixel SAM relabels goes back to its pseudo-label when its colour is "
+        "nearer the unchanged pixels of its old class than of its new one, both within this "
+        "share of the image width of the change (none: off)",
+    )
+
     def __post_init__(self) -> None:
         parse_preset(self.preset)
         for name in ("exclude_classes", "direct_classes"):
@@ -192,6 +199,11 @@ class RefineConfig:
                 raise InputError(f"{name} must be > 0 pixels, got {value}")
         if not 0 <= self.guard_minor <= 1:
             raise InputError(f"guard_minor must lie in [0, 1], got {self.guard_minor}")
+        if self.guard_colour is not None and not 0 < self.guard_colour <= 1:
+            raise InputError(
+                f"guard_colour must be a share of the image width in (0, 1], got "
+                f"{self.guard_colour}"
+            )
 
     def sam_input_size(self, label_size: Size) -> Size:
         """The size SAM sees a frame at: ``sam_size``, else that of the frame's pseudo-label

@@ -25,6 +25,7 @@ from mapsam import labels as nyu40
 from mapsam.camera import Size, format_size
 from mapsam.errors import InputError
 from mapsam.refinement.calculated import calculated_prompts
+from mapsam.refinement.colour_support import colour_supported, smoothed_lab
 from mapsam.refinement.config import RefineConfig, StrategyOptions, preset_string
 from mapsam.refinement.embedding_cache import EmbeddingCache
 from mapsam.refinement.fill import fill_uncovered
@@ -79,7 +80,7 @@ def prepare_frame(
     else:
         embedding, hit = cache.embed(segmenter, rgb)
     seconds = 0.0 if hit else time.perf_counter() - start
-    return FramePredictor(segmenter, embedding, encoder_seconds=seconds)
+    return FramePredictor(segmenter, embedding, rgb, encoder_seconds=seconds)
 
 
 @dataclass
@@ -97,6 +98,8 @@ class RefineResult:
     """int32 at the SAM input size: index of the mask that labelled each pixel, -1 = fill."""
     seconds: dict[str, float] = field(default_factory=dict)
     """prompts, decoder, fusion; encoder too from :func:`refine_image` (0 on a cache hit)."""
+    colour_reverted: int = 0
+    """Pixels at the SAM size the colour check gave back to the pseudo-label."""
 
     def record(self) -> dict[str, Any]:
         """JSON-ready account of every prompt and mask, for debugging a frame."""
@@ -129,6 +132,7 @@ class RefineResult:
             "prompts": prompts,
             "pixels_from_masks": int(self.winner.size - won[0]),
             "pixels_filled": int(won[0]),
+            "pixels_colour_reverted": self.colour_reverted,
             "ms": {k: round(1000 * v, 2) for k, v in self.seconds.items()},
         }
 
@@ -177,6 +181,13 @@ def refine(
     masks = guard_masks(batch.masks, decisions, plans, pseudo_sam, cfg, size[0] / pseudo.shape[1])
     painted, winner = paint(masks, decisions, paint_order(decisions, plans), pseudo_sam.shape)
     labels = fill_uncovered(painted, winner >= 0, pseudo_sam, options.fill)
+    colour_reverted = 0
+    if cfg.guard_colour is not None:
+        checked = colour_supported(
+            smoothed_lab(predictor.image), pseudo_sam, labels, cfg.guard_colour * size[0]
+        )
+        colour_reverted = int(np.count_nonzero(checked != labels))
+        labels = checked
     labels = resize_labels(labels, _size_of(pseudo))
     if cfg.confidence_threshold is not None:
         labels = gate_by_confidence(labels, pseudo, confidence, cfg.confidence_threshold)
@@ -186,7 +197,7 @@ def refine(
         "decoder": predictor.decoder_seconds - decoded_before,
         "fusion": t3 - t2,
     }
-    return RefineResult(labels, cfg, options, plans, decisions, winner, seconds)
+    return RefineResult(labels, cfg, options, plans, decisions, winner, seconds, colour_reverted)
 
 
 def embed_for_refining(

@@ -100,6 +100,8 @@ class FramePredictor:
 
     segmenter: PromptableSegmenter
     embedding: ImageEmbedding
+    image: np.ndarray
+    """The RGB frame as embedded (at ``size``), for the colour check."""
     encoder_seconds: float = 0.0
     """Time spent embedding this frame (0 when the embedding came from a cache)."""
     decoder_seconds: float = field(default=0.0)
