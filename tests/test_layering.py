@@ -2,8 +2,9 @@
 refinement, data) never import what is built on them (pipeline, adaptation, report, cli), the
 product never imports the benches, and no module imports itself round a circle.
 
-Every ``import`` counts, in a function or under TYPE_CHECKING too: a lazy import hides a
-dependency from the import system, not from the design."""
+Every ``import`` counts, in a function or under TYPE_CHECKING too, and so does a module named
+in a string (``importlib.import_module``): a lazy import hides a dependency from the import
+system, not from the design."""
 
 from __future__ import annotations
 
@@ -33,6 +34,10 @@ def _imports(path: Path) -> list[tuple[str, int]]:
             # ``from pkg import name`` imports the module pkg.name when there is one
             found += [(f"{node.module}.{alias.name}", node.lineno) for alias in node.names]
             found.append((node.module, node.lineno))
+        elif isinstance(node, ast.Constant) and isinstance(node.value, str):
+            # a module named in a string is imported through importlib (the CLI's command and
+            # bench tables): it counts as an import of the module that names it
+            found.append((node.value, node.lineno))
     return [(name, line) for name, line in found if name.split(".")[0] == "mapsam"]
 
 
@@ -62,6 +67,20 @@ def test_lower_layers_import_nothing_above_them():
     assert not arrows, "lower layers import upper ones:\n" + "\n".join(arrows)
 
 
+def test_stage_libraries_stand_on_data_alone():
+    """data reads scenes and knows no stage; segmentation, mapping and refinement each build on
+    data (and the shared helpers), never on one another."""
+    stages = ("segmentation", "mapping", "refinement")
+    arrows = [
+        f"{module}:{line} -> {target}"
+        for module, targets in _graph().items()
+        if _layer(module) in LOWER
+        for target, line in targets
+        if _layer(target) in stages and _layer(target) != _layer(module)
+    ]
+    assert not arrows, "a stage library imports another stage:\n" + "\n".join(arrows)
+
+
 def test_only_the_cli_imports_the_benches():
     arrows = [
         f"{module}:{line} -> {target}"
@@ -71,6 +90,30 @@ def test_only_the_cli_imports_the_benches():
         if _layer(target) == "bench"
     ]
     assert not arrows, "product modules import mapsam.bench:\n" + "\n".join(arrows)
+
+
+def test_the_benches_import_nothing_from_the_cli():
+    """The CLI dispatches to the benches; a bench that reached back into a command would run
+    the command's code under the bench's name (the library holds what both run)."""
+    arrows = [
+        f"{module}:{line} -> {target}"
+        for module, targets in _graph().items()
+        if _layer(module) in ("bench", "testing")
+        for target, line in targets
+        if _layer(target) == "cli"
+    ]
+    assert not arrows, "benches import the CLI:\n" + "\n".join(arrows)
+
+
+def test_only_tests_and_benches_use_the_testing_fixtures():
+    arrows = [
+        f"{module}:{line} -> {target}"
+        for module, targets in _graph().items()
+        if _layer(module) not in ("bench", "testing")
+        for target, line in targets
+        if _layer(target) == "testing"
+    ]
+    assert not arrows, "product modules import mapsam.testing:\n" + "\n".join(arrows)
 
 
 def test_no_import_cycles():

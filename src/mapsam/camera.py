@@ -48,6 +48,20 @@ def format_size(size: Size) -> str:
     return f"{size[0]}x{size[1]}"
 
 
+ASPECT_TOLERANCE = 0.01
+"""Two sizes show the same view when their aspect ratios differ by at most this share."""
+
+
+def check_same_aspect(a: Size, b: Size, what: str) -> None:
+    """InputError unless ``a`` and ``b`` are one picture at two scales."""
+    ra, rb = a[0] / a[1], b[0] / b[1]
+    if abs(ra - rb) > ASPECT_TOLERANCE * rb:
+        raise InputError(
+            f"{what}: sizes {format_size(a)} and {format_size(b)} differ in aspect ratio "
+            "(they must show the same view, at most at a different scale)"
+        )
+
+
 def _is_tensor(x: Any) -> bool:
     """True for a torch tensor; torch is not imported for it (a tensor exists only once torch
     is loaded), so that numpy-only callers such as the CLI start fast."""

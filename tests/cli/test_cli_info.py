@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 from conftest import write_tiny_scene
 from mapsam.cli import main
@@ -36,9 +37,17 @@ def test_help_and_version_start_without_torch():
     assert out.stdout.strip().endswith("no torch") and "mapsam 0.1.0" in out.stdout
 
 
-def test_every_command_registers():
+def test_every_command_module_is_a_command_and_registers():
+    """A module of mapsam/cli that defines ``register`` is a command (else it is unreachable),
+    and the parser offers every command."""
+    import mapsam.cli
     from mapsam.cli import COMMANDS, build_parser
 
+    folder = Path(mapsam.cli.__file__).parent
+    modules = {
+        f"mapsam.cli.{p.stem}" for p in folder.glob("*.py") if "\ndef register(" in p.read_text()
+    }
+    assert modules == set(COMMANDS.values())
     parser = build_parser("*")
     sub = next(a for a in parser._actions if a.dest == "command")
     assert list(sub.choices) == list(COMMANDS)

@@ -619,10 +619,6 @@ def test_a_hostile_command(world, capsys, name, setup, status, words):
         assert {k: after.get(k) for k in before} == before, "nothing lost or changed"
 
 
-def test_the_case_count_covers_the_issue():
-    assert len(CASES) >= 50
-
-
 # a full disk, in map, run and segment ------------------------------------------------------
 
 

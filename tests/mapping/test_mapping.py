@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from mapsam import labels as nyu40
-from mapsam.bench.analytic_scene import furnished_room, look_at, orbit_poses, pinhole
 from mapsam.bench.mapping import box_surface_points
 from mapsam.errors import InputError
 from mapsam.mapping import MapConfig, SemanticMap
@@ -20,6 +19,7 @@ from mapsam.mapping.compiled import use_compiled
 from mapsam.mapping.frame_input import prepare_frame
 from mapsam.mapping.mesh import Mesh
 from mapsam.mapping.semantics import RENORM_AT
+from mapsam.testing.analytic_scene import furnished_room, look_at, orbit_poses, pinhole
 
 SIZE = (96, 72)
 K = pinhole(SIZE)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from mapsam.bench import mapping as bench
-from mapsam.bench.analytic_scene import furnished_room, orbit_poses, pinhole
 from mapsam.cli import main
 from mapsam.data import Scene, SceneWriter
 from mapsam.io import read_single_channel, write_image
+from mapsam.testing.analytic_scene import furnished_room, orbit_poses, pinhole
 
 SIZE = (80, 60)
 

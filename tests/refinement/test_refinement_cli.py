@@ -7,11 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.cli import main
 from mapsam.data import Frame, SceneWriter
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.io import read_single_channel, write_image
+from mapsam.testing.degrade import blocky
+from mapsam.testing.shapes import render_shapes
 
 SIZE = (160, 120)
 
@@ -75,8 +76,8 @@ def test_refine_rejects_bad_pseudo_labels_and_a_missing_model(scene, tmp_path, c
 
 
 def test_bench_refine_guard_scores_near_correct_labels(scene, capsys):
-    from mapsam.bench.refine_guard import BACKGROUND, dilate_objects
     from mapsam.data.selection import spread
+    from mapsam.testing.degrade import BACKGROUND, dilate_objects
 
     root, gts = scene
     args = ["bench", "refine-guard", str(root / "scene"), "--frames", "1", "--guard-shares",

@@ -6,15 +6,19 @@ fetch instructions. The encoder takes about a second per frame here, so few fram
 
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 import pytest
 
-from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.evaluation import ConfusionMatrix
+from mapsam.onnx_runtime import available_cores
 from mapsam.refinement import RefineConfig, prepare_frame, refine, refine_image
 from mapsam.refinement.minisam import MAX_BATCH, MinisamSegmenter
-from mapsam.refinement.segmenter import Prompt, available_cores
+from mapsam.refinement.segmenter import Prompt
+from mapsam.testing.degrade import blocky
+from mapsam.testing.shapes import render_shapes
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +31,10 @@ def miou(pred: np.ndarray, gt: np.ndarray) -> float:
 
 
 def test_sessions_use_every_available_core(minisam):
-    assert minisam.threads == available_cores()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert available_cores() == cores
+    for session in (minisam._encoder, minisam._decoder):
+        assert session.get_session_options().intra_op_num_threads == cores
 
 
 def test_masks_follow_the_prompted_object(minisam):

@@ -8,7 +8,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.errors import InputError
 from mapsam.refinement import RefineConfig, refine_image
 from mapsam.refinement.backends import build_sam
@@ -17,6 +16,8 @@ from mapsam.refinement.minisam import INPUT_SIZE, MinisamSegmenter, preprocess
 from mapsam.refinement.minisam_torch import MinisamTorchSegmenter, check_encoder_size
 from mapsam.refinement.sam_decoder import mask_resize_matrix, resize_matrix
 from mapsam.refinement.segmenter import Prompt
+from mapsam.testing.degrade import blocky
+from mapsam.testing.shapes import render_shapes
 
 PROMPTS = [
     Prompt(point=(100.0, 120.0)),

@@ -15,10 +15,11 @@ import sam2
 import torch
 from omegaconf import OmegaConf
 
-from mapsam.bench.shapes import blocky, render_shapes
 from mapsam.errors import InputError
 from mapsam.refinement import EmbeddingCache, Prompt, RefineConfig, prepare_frame, refine
 from mapsam.refinement.sam2_backend import Sam2Segmenter
+from mapsam.testing.degrade import blocky
+from mapsam.testing.shapes import render_shapes
 
 # sam2's own code calls torch.jit.script, which torch now warns about
 pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:FutureWarning")

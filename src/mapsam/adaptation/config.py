@@ -12,6 +12,7 @@ earlier scenes plus 10% of the source set, mixed 1:1 with the current scene's fr
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -426,3 +427,29 @@ class OnlineRunConfig:
     map: MapConfig = field(default_factory=MapConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     sam: SamConfig = field(default_factory=SamConfig)
+
+
+def add_online_arguments(p: argparse.ArgumentParser, out_required: bool = True) -> None:
+    """The stream, the output and every setting of :class:`OnlineRunConfig`, the scene and the
+    bag topics, as flags (``mapsam online`` and ``mapsam bench online``)."""
+    from mapsam.config import add_arguments
+    from mapsam.data.rosbag.options import BagSync, BagTopics
+
+    p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
+    p.add_argument("--out", required=out_required, help="folder for model.pt, map and online.json")
+    add_arguments(p, SceneConfig)
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument(
+        "--rerun", action="store_true",
+        help="stream the loop to the Rerun viewer (frames, live labels, the map growing, both "
+        "mIoU curves); needs the view extra: pip install 'mapsam[view]'",
+    )  # fmt: skip
+    p.add_argument(
+        "--rerun-save", type=Path, default=None, metavar="FILE.rrd",
+        help="as --rerun, into a recording to open later (`rerun FILE.rrd`)",
+    )  # fmt: skip
+    # a stream has no epochs and no known length for a learning-rate schedule
+    skip = ("epochs", "workers", "poly_power", "warmup_steps")
+    add_arguments(p, OnlineRunConfig, skip=skip)
+    add_arguments(p, BagTopics)
+    add_arguments(p, BagSync)

@@ -10,6 +10,12 @@
     RUN/models/<scene>.pt              independent mode: each scene's network
     RUN/model.pt                       sequential mode: the network after the sequence
     RUN/labels/, RUN/labels_rR/        pipeline runs that labelled the scenes here (round R)
+
+and the online folder (``mapsam online --out DIR``)::
+
+    DIR/model.pt                       the source weights and the stream's domain's set
+    DIR/map.npz, DIR/mesh.ply          the map the stream built (as a pipeline run's)
+    DIR/online.json                    config, counters, rounds, every scored frame
 """
 
 from __future__ import annotations
@@ -29,6 +35,9 @@ MODEL_FILE = "model.pt"
 """The sequential run's final network, with batch-norm statistics per domain."""
 MODELS_DIR = "models"
 """The independent run's networks, one per scene."""
+ONLINE_KIND = "online"
+"""The kind of folder ``mapsam online`` owns."""
+ONLINE_RECORD = "online.json"
 LABELS_DIR = "labels"
 """The pipeline run that labels scenes here when no --labels-from is given (round 1)."""
 

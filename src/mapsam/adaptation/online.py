@@ -18,21 +18,27 @@ same frames.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
+import itertools
 import threading
 from collections import deque
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
 from mapsam import labels as nyu40
-from mapsam.adaptation.config import OnlineConfig
+from mapsam.adaptation.config import OnlineConfig, OnlineRunConfig
 from mapsam.adaptation.record import TeacherTally
 from mapsam.data.frame import Frame
+from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
 from mapsam.mapping import MapConfig, RenderConfig, SemanticMap
 from mapsam.refinement import RefineConfig, refine_image
@@ -409,3 +415,96 @@ class OnlineLoop:
             self._thread.join()
         self._swap_in()
         return self.status
+
+
+class StreamWatch(Protocol):
+    """What watches a stream go by (the Rerun log of ``mapsam online --rerun``)."""
+
+    def frame(self, n: int, frame: Frame, live: np.ndarray, loop: OnlineLoop) -> None: ...
+
+    def close(self, loop: OnlineLoop) -> None: ...
+
+
+def run_online(
+    source: Iterable[Frame],
+    run_cfg: OnlineRunConfig,
+    out: Path,
+    source_path: str | Path,
+    max_frames: int | None = None,
+    watch: Callable[[str], AbstractContextManager[StreamWatch]] | None = None,
+) -> dict[str, Any]:
+    """Stream ``source`` (a Scene or a BagSource, read from ``source_path``) once through the
+    loop into the owned folder ``out``: the adapted model, the map and the record
+    (:mod:`mapsam.adaptation.layout`); returns the record. ``watch(domain)``, when given, opens
+    what sees every frame go by."""
+    from mapsam.adaptation.layout import MODEL_FILE, ONLINE_KIND, ONLINE_RECORD
+    from mapsam.adaptation.sequence import save_model
+    from mapsam.config import to_dict
+    from mapsam.data.scannet import Scene
+    from mapsam.device import pick_device, seed_everything
+    from mapsam.io import write_json
+    from mapsam.output_folder import owned_folder
+    from mapsam.pipeline.layout import MAP_FILE, MESH_FILE
+    from mapsam.progress import progress
+    from mapsam.refinement.backends import build_sam
+    from mapsam.segmentation.bn_domains import SOURCE, apply_bn_state, resolve_domain, scene_domain
+    from mapsam.segmentation.checkpoint import load_checkpoint
+
+    if max_frames is not None and max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {max_frames}")
+    cfg = run_cfg.online.validate()
+    run_cfg.map.validate()  # before any work: a stream has no scene to choose --voxel auto from
+    device = pick_device(cfg.train.device)
+    seed_everything(cfg.train.seed)
+    ckpt = load_checkpoint(run_cfg.checkpoint, device=device)
+    domain = scene_domain(source) if isinstance(source, Scene) else cfg.domain
+    domains = dict(ckpt.bn_domains)
+    wanted = run_cfg.bn_domain
+    if wanted == "auto":
+        wanted = domain if domain in domains else SOURCE
+    start = resolve_domain(domains, wanted)  # an unknown name is refused, listing those held
+    if cfg.train_params == "all":  # the live model trains on from the set picked
+        if start != SOURCE:
+            apply_bn_state(ckpt.model, domains[start])
+    elif start == SOURCE:  # the stream's domain starts from the source's own tensors
+        domains.pop(domain, None)
+    else:
+        domains[domain] = domains[start]
+    sam = build_sam(run_cfg.sam) if cfg.labels == "refined" else None
+    watching = watch(domain or "stream") if watch is not None else contextlib.nullcontext()
+    with owned_folder(out, ONLINE_KIND), watching as shown:
+        loop = OnlineLoop(
+            ckpt.model, sam, cfg, run_cfg.map, run_cfg.refine, device, domains, domain
+        )
+        rounds: list[dict] = []
+        frames = itertools.islice(source, max_frames)
+        total = min(len(source), max_frames or len(source))  # type: ignore[arg-type]
+        for n, frame in enumerate(progress(frames, "online", total=total, status=loop.status.line)):
+            done = loop.status.rounds_done
+            live = loop.push(frame)
+            if shown is not None:
+                shown.frame(n, frame, live, loop)
+            if loop.status.rounds_done > done:
+                rounds.append(loop.status.to_dict())
+        status = loop.close()
+        if shown is not None:
+            shown.close(loop)
+        kept = loop.bn_domains if cfg.train_params != "all" else {}
+        save_model(out / MODEL_FILE, loop.model, ckpt.backbone, to_dict(run_cfg), kept,
+                   status.to_dict())  # fmt: skip
+        loop.map.save(out / MAP_FILE)
+        loop.map.to_mesh().write_ply(out / MESH_FILE)
+        scored = [s.to_dict() for s in loop.scored]
+        record = {
+            "source": str(Path(source_path).resolve()),
+            "checkpoint": str(run_cfg.checkpoint.resolve()),
+            "domain": domain,
+            "started_from": start,
+            "config": to_dict(run_cfg),
+            "status": status.to_dict(),
+            "last_third": last_part(scored, status.frames_in),
+            "rounds": rounds,
+            "scored": scored,
+        }
+        write_json(out / ONLINE_RECORD, record)
+    return record

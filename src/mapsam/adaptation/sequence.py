@@ -43,7 +43,7 @@ from mapsam.adaptation.replay import mixed_plan, replay_pool
 from mapsam.adaptation.weight_merge import merge_state
 from mapsam.config import to_dict
 from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, scene_id
-from mapsam.data.label_folder import label_path
+from mapsam.data.label_folder import LABEL_SUFFIX, label_path
 from mapsam.data.scannet import COLOR_DIR, Scene
 from mapsam.data.selection import select_frames, split_valid
 from mapsam.device import pick_device, seed_everything
@@ -399,11 +399,12 @@ CONTENT_KEYS = ("labels_content", "images_content")
 
 
 def trained_on(scene: Scene, label_dir: Path, checkpoint: Path) -> dict[str, str]:
-    """The content digests of the labels and the colour images a scene trains on: part of its
-    checkpoint's key, so that a rerun on labels or images that changed trains again."""
+    """The content digests of the label images and the colour images a scene trains on: part
+    of its checkpoint's key, so that a rerun on labels or images that changed trains again (and
+    one that wrote the same labels again, with a new stage record beside them, does not)."""
     cache = checkpoint.parent / f".{checkpoint.stem}{HASH_CACHE}"
     return {
-        "labels_content": hashed_digest(label_dir),
+        "labels_content": hashed_digest(label_dir, suffix=LABEL_SUFFIX),
         "images_content": hashed_digest(scene.root / COLOR_DIR, cache),
     }
 

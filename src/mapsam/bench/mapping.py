@@ -79,7 +79,7 @@ def _frames(args: argparse.Namespace, size: Size) -> tuple[list[Frame], str]:
         ids = select_frames(scene, read_gt=False).frames
         step = max(1, len(ids) // args.frames)
         return [scene.frame(i) for i in ids[::step][: args.frames]], str(scene.root)
-    from mapsam.bench.analytic_scene import furnished_room, orbit_poses, pinhole
+    from mapsam.testing.analytic_scene import furnished_room, orbit_poses, pinhole
 
     room = furnished_room()
     frames = room.frames(orbit_poses(room, args.frames), pinhole(size), size)

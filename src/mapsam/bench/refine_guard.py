@@ -32,21 +32,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
 from mapsam import labels as nyu40
-from mapsam.bench.shapes import blocky
 from mapsam.camera import format_size, parse_size
 from mapsam.data.scannet import Scene
 from mapsam.data.selection import select_frames, spread
 from mapsam.evaluation import THESIS_RULE, ConfusionMatrix
 from mapsam.refinement.config import DEFAULT_PRESET, RefineConfig
 from mapsam.refinement.refiner import prepare_frame, refine
-
-BACKGROUND = tuple(nyu40.ID[n] for n in ("wall", "floor", "ceiling"))
-"""Classes the grown objects spread over in ``dilate10``, with the scene's most frequent one."""
-DOWNSAMPLE = 16
-GROW_PX = 10
+from mapsam.testing.degrade import BACKGROUND, DOWNSAMPLE, GROW_PX, blocky, dilate_objects
 
 
 def scene_background(gts: list[np.ndarray]) -> tuple[int, ...]:
@@ -59,19 +53,6 @@ def scene_background(gts: list[np.ndarray]) -> tuple[int, ...]:
     if not counts.any():
         return BACKGROUND
     return tuple(sorted(set(BACKGROUND) | {int(np.argmax(counts))}))
-
-
-def dilate_objects(
-    gt: np.ndarray, radius: float = GROW_PX, background: tuple[int, ...] = BACKGROUND
-) -> np.ndarray:
-    """``gt`` with every ``background`` pixel within ``radius`` px of an object taking the
-    nearest object pixel's class (objects: known classes other than ``background``)."""
-    objects = (gt > 0) & ~np.isin(gt, background)
-    if not objects.any():
-        return gt.copy()
-    dist, (rows, cols) = ndimage.distance_transform_edt(~objects, return_indices=True)
-    grow = np.isin(gt, background) & (dist <= radius)
-    return np.where(grow, gt[rows, cols], gt).astype(np.uint8)
 
 
 DEGRADATIONS: dict[str, Callable[[np.ndarray, tuple[int, ...]], np.ndarray]] = {

@@ -43,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mapsam.camera import check_same_aspect
     from mapsam.cli.common import check_folder_scene
     from mapsam.config import from_args, to_dict
     from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, stat_digest
@@ -57,7 +58,6 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.refinement.backends import build_sam
     from mapsam.refinement.config import RefineConfig, SamConfig, preset_string
     from mapsam.refinement.embedding_cache import open_cache
-    from mapsam.refinement.refiner import check_same_aspect
 
     cfg = from_args(RefineConfig, args)
     options = cfg.options()

@@ -25,10 +25,14 @@ from mapsam.data.scannet import COLOR_DIR, DEPTH_DIR, INTRINSIC_COLOR, POSE_DIR,
 from mapsam.io import write_json
 
 
-def _files(folder: Path) -> list[Path]:
+def _files(folder: Path, suffix: str | None = None) -> list[Path]:
     if not folder.is_dir():
         return []
-    return sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+    return sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and suffix in (None, p.suffix)
+    )
 
 
 def stat_digest(folder: Path) -> str:
@@ -68,8 +72,9 @@ def file_blake2b(path: Path) -> str:
     return h.hexdigest()
 
 
-def hashed_digest(folder: Path, cache: Path | None = None) -> str:
-    """Hash of every file's name and content hash in ``folder``; with ``cache`` (a JSON file),
+def hashed_digest(folder: Path, cache: Path | None = None, suffix: str | None = None) -> str:
+    """Hash of every file's name and content hash in ``folder`` (those ending in ``suffix``
+    when given); with ``cache`` (a JSON file),
     a file whose size, mtime, inode and ctime are those recorded there is not read again, and
     the cache is rewritten when anything changed."""
     old: dict = {}
@@ -80,7 +85,7 @@ def hashed_digest(folder: Path, cache: Path | None = None) -> str:
             old = {}  # a cache that a kill cut short: hash again
     entries = {}
     h = hashlib.sha256()
-    for p in _files(folder):
+    for p in _files(folder, suffix):
         stamp, entry = _stamp(p), old.get(p.name) if isinstance(old, dict) else None
         if not (isinstance(entry, dict) and entry.get("stat") == stamp and entry.get("blake2b")):
             entry = {"stat": stamp, "blake2b": file_blake2b(p)}

@@ -17,13 +17,15 @@ from mapsam import labels as nyu40
 from mapsam.data.scannet import DEPTH_SHIFT
 from mapsam.io import read_single_channel, write_image
 
+LABEL_SUFFIX = ".png"
+"""A frame's label image; the folder's other files (the stage's record) are not labels."""
 CONFIDENCE_DIR = "confidence"
 CONFIDENCE_SCALE = 255
 DEPTH_DIR = "depth"
 
 
 def label_path(folder: Path, frame_id: int) -> Path:
-    return Path(folder) / f"{frame_id}.png"
+    return Path(folder) / f"{frame_id}{LABEL_SUFFIX}"
 
 
 def confidence_path(folder: Path, frame_id: int) -> Path:

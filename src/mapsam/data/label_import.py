@@ -258,7 +258,7 @@ class NetworkFiles:
 
 def size_checker(scene: Scene) -> Callable[[np.ndarray, Path], None]:
     """Refuses an image that does not show the colour image's view (other aspect ratio)."""
-    from mapsam.refinement.refiner import check_same_aspect
+    from mapsam.camera import check_same_aspect
 
     def check(image: np.ndarray, path: Path) -> None:
         check_same_aspect(

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mapsam.camera import format_size
+from mapsam.camera import check_same_aspect, format_size
 from mapsam.config import to_dict
 from mapsam.data.fingerprint import HASH_CACHE, SceneFingerprint, hashed_digest, scene_id
 from mapsam.data.scannet import COLOR_DIR, Scene
@@ -38,7 +38,6 @@ from mapsam.pipeline.layout import (
 from mapsam.pipeline.reused_labels import reused_labels
 from mapsam.pipeline.stage_dir import StageDir, check_stage_folder, params_key
 from mapsam.refinement.config import preset_string
-from mapsam.refinement.refiner import check_same_aspect
 
 
 @dataclass

@@ -178,9 +178,9 @@ def refine(
     (as ``render`` writes it), or from ``confidence``, a folder of ``<frame>.png``. ``masks``
     also writes which mask labelled each pixel (:func:`masks_path`).
     """
+    from mapsam.camera import check_same_aspect
     from mapsam.io import write_image, write_json
     from mapsam.refinement.encoder_pipeline import FrameInputs, refine_frames
-    from mapsam.refinement.refiner import check_same_aspect
 
     def load(i: int) -> FrameInputs:
         conf = None

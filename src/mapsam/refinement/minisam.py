@@ -21,13 +21,13 @@ import cv2
 import numpy as np
 
 from mapsam.errors import InputError
+from mapsam.onnx_runtime import available_cores, open_session
 from mapsam.refinement import model_cache
 from mapsam.refinement.segmenter import (
     ImageEmbedding,
     MaskBatch,
     Prompt,
     PromptableSegmenter,
-    available_cores,
     check_rgb,
 )
 
@@ -96,26 +96,6 @@ def batched_decoder(path: Path) -> bytes:
             dim.Clear()
             dim.dim_param = "prompts"
     return model.SerializeToString()
-
-
-def open_session(model: Path | bytes, threads: int, what: Path):
-    """An onnxruntime session on CUDA when onnxruntime has it, else the CPU; a file it cannot
-    load is an InputError naming ``what``."""
-    import onnxruntime as ort
-
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads
-    opts.inter_op_num_threads = 1
-    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    providers = ["CPUExecutionProvider"]
-    if "CUDAExecutionProvider" in ort.get_available_providers():
-        providers.insert(0, "CUDAExecutionProvider")
-    try:
-        source = str(model) if isinstance(model, Path) else model
-        session = ort.InferenceSession(source, opts, providers=providers)
-    except Exception as e:  # onnxruntime raises its own exception types for corrupt files
-        raise InputError(f"{what}: onnxruntime cannot load it ({e})") from None
-    return session
 
 
 def _session(model: Path | bytes, threads: int, expected: tuple[str, ...], what: Path):

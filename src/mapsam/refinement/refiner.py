@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from mapsam import labels as nyu40
-from mapsam.camera import Size, format_size
+from mapsam.camera import Size, check_same_aspect, format_size
 from mapsam.errors import InputError
 from mapsam.refinement.calculated import calculated_prompts
 from mapsam.refinement.colour_support import colour_supported, smoothed_lab
@@ -36,21 +36,9 @@ from mapsam.refinement.prompts import PlannedPrompt
 from mapsam.refinement.rejection import check_confidence, gate_by_confidence
 from mapsam.refinement.segmenter import FramePredictor, PromptableSegmenter, check_rgb
 
-ASPECT_TOLERANCE = 0.01
-
 
 def _size_of(image: np.ndarray) -> Size:
     return (image.shape[1], image.shape[0])
-
-
-def check_same_aspect(a: Size, b: Size, what: str) -> None:
-    """InputError unless ``a`` and ``b`` are one picture at two scales."""
-    ra, rb = a[0] / a[1], b[0] / b[1]
-    if abs(ra - rb) > ASPECT_TOLERANCE * rb:
-        raise InputError(
-            f"{what}: sizes {format_size(a)} and {format_size(b)} differ in aspect ratio "
-            "(they must show the same view, at most at a different scale)"
-        )
 
 
 def resize_rgb(rgb: np.ndarray, size: Size) -> np.ndarray:

@@ -9,7 +9,6 @@ prompting strategy run on a frame takes the same :class:`FramePredictor`.
 
 from __future__ import annotations
 
-import os
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -84,14 +83,6 @@ def check_rgb(rgb: np.ndarray, what: str = "image") -> np.ndarray:
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise InputError(f"{what}: expected an HxWx3 uint8 RGB image, got {rgb.dtype} {rgb.shape}")
     return rgb
-
-
-def available_cores() -> int:
-    """Cores this process may run on (the affinity mask, not the machine's count)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 @dataclass

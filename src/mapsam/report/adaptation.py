@@ -169,22 +169,24 @@ def examples_png(root: Path, rec: dict[str, Any], per_scene: int = 2) -> bytes |
     from mapsam.adaptation.config import AdaptConfig
     from mapsam.config import from_args
     from mapsam.data.selection import select_frames, spread
+    from mapsam.device import pick_device
     from mapsam.evaluation import ConfusionMatrix
     from mapsam.segmentation.checkpoint import load_checkpoint
     from mapsam.segmentation.inference import Labeler
 
     cfg = from_args(AdaptConfig, rec["config"])
-    source = load_checkpoint(rec["checkpoint"]).model
+    device = pick_device()  # this machine's, not the run's: a report may be made elsewhere
+    source = load_checkpoint(rec["checkpoint"], device=device).model
     rows, shown = [], set()
     for step, scene_dir in zip(rec["steps"], rec["scenes"], strict=True):
         scene = cfg.scene.open(scene_dir)
         frames = spread(select_frames(scene).validation, per_scene)
         if step["after"] is None or not frames:
             continue
-        adapted = load_checkpoint(network_of(root, rec, step))
+        adapted = load_checkpoint(network_of(root, rec, step), device=device)
         nets = {
-            "source model": Labeler(source, "cpu", batch_size=1),
-            "adapted": Labeler(adapted.model, "cpu", batch_size=1, bn_domains=adapted.bn_domains),
+            "source model": Labeler(source, device, batch_size=1),
+            "adapted": Labeler(adapted.model, device, batch_size=1, bn_domains=adapted.bn_domains),
         }
         for i in frames:
             rgb, gt = scene.read_rgb(i), scene.read_gt(i)

@@ -41,8 +41,7 @@ class OnnxLabeler:
     """An ONNX network with one image input (batch 1) and one score output."""
 
     def __init__(self, cfg: OnnxConfig, threads: int | None = None) -> None:
-        from mapsam.refinement.minisam import open_session
-        from mapsam.refinement.segmenter import available_cores
+        from mapsam.onnx_runtime import available_cores, open_session
 
         if cfg.onnx is None or cfg.classes is None:
             raise InputError("--onnx MODEL needs --classes MAP (output channel -> NYU40)")

@@ -6,7 +6,8 @@ mixes replay frames in), with a poly learning-rate schedule, plain or class-bala
 entropy ignoring unknown pixels, and validation mIoU after every epoch. After each epoch the
 checkpoint holds weights, optimizer, schedule and RNG state, so a killed run resumes at the last
 finished epoch and ends with the same weights as an uninterrupted one. The resolved config and
-the history are written beside it as JSON. :func:`train_source` is ``mapsam train-source``.
+the history are written beside it as JSON. Source training (``mapsam train-source``) is
+:mod:`mapsam.segmentation.source_training`.
 """
 
 from __future__ import annotations

@@ -56,12 +56,3 @@ def render_shapes(size: Size = (320, 240), seed: int = 0) -> tuple[np.ndarray, n
     noise = rng.normal(0, 6, (h, w, 1)).astype(np.float32)
     image = cv2.GaussianBlur(rgb * shade + noise, (0, 0), 0.7)
     return np.clip(image, 0, 255).astype(np.uint8), gt
-
-
-def blocky(labels: np.ndarray, factor: int = 8) -> np.ndarray:
-    """``labels`` downsampled by ``factor`` and upsampled back (nearest): a coarse pseudo-label."""
-    h, w = labels.shape
-    small = cv2.resize(
-        labels, (max(1, w // factor), max(1, h // factor)), interpolation=cv2.INTER_NEAREST
-    )
-    return cv2.resize(small, (w, h), interpolation=cv2.INTER_NEAREST)
