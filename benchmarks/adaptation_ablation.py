@@ -34,6 +34,8 @@ VARIANTS: dict[str, list[str]] = {
     "holdout-fallback": ["--recipe", "bn-domain", "--classmix", "0", "--holdout", "0.2",
                          "--fallback"],
     "head-l2sp": ["--recipe", "head-domain", "--classmix", "0.5", "--l2sp", "0.1"],
+    "relabelled-3": ["--recipe", "bn-domain", "--classmix", "0.5", "--pixel-weight", "confidence",
+                     "--relabelled-weight", "3"],
     "pseudo": ["--recipe", "bn-domain", "--classmix", "0", "--labels", "pseudo"],
     "pseudo-classmix": ["--recipe", "bn-domain", "--classmix", "0.5", "--labels", "pseudo"],
 }  # fmt: skip

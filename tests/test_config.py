@@ -67,3 +67,15 @@ def test_none_turns_an_optional_setting_off():
     assert from_args(Outer, p.parse_args(["--share", "none"])).share is None
     assert from_args(Outer, p.parse_args(["--share", "0.5"])).share == 0.5
     assert from_args(Outer, p.parse_args([])).share == 0.25
+
+
+def test_unset_flags_keep_the_base_and_given_ones_override_it():
+    """What ``mapsam adapt`` builds on: a recipe is a whole config, and only the flags given
+    change it, even to the plain default's value."""
+    base = Outer(every=5, fp16=True, inner=Inner(0.02, "grid"))
+    p = argparse.ArgumentParser()
+    add_arguments(p, Outer, unset="unless the base sets another")
+    assert "(default: 1, unless the base sets another)" in " ".join(p.format_help().split())
+    assert from_args(Outer, p.parse_args([]), base=base) == base
+    cfg = from_args(Outer, p.parse_args(["--every", "1", "--no-fp16", "--voxel", "0.05"]), base)
+    assert (cfg.every, cfg.fp16, cfg.inner) == (1, False, Inner(0.05, "grid"))

@@ -97,11 +97,27 @@ def _walk(cfg: Any) -> typing.Iterator[tuple[dataclasses.Field, Any, Any]]:
             yield f, tp, getattr(cfg, f.name)
 
 
+class _Unset:
+    def __repr__(self) -> str:
+        return "UNSET"
+
+
+UNSET = _Unset()
+"""The parsed value of a flag that was not given, under ``add_arguments(..., unset=True)``:
+:func:`from_args` then keeps its base's value (a recipe's, say) instead of the flag's default."""
+
+
 def add_arguments(
-    parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (), base: Any = None
+    parser: argparse.ArgumentParser,
+    cls: type,
+    skip: tuple[str, ...] = (),
+    base: Any = None,
+    unset: str | None = None,
 ) -> None:
     """Add a ``--flag`` for every (nested) field of ``cls`` except those in ``skip``; defaults
-    are ``base``'s (an instance of ``cls``), else ``cls()``'s."""
+    are ``base``'s (an instance of ``cls``), else ``cls()``'s. With ``unset`` (words the help
+    adds after each default) a flag not given parses to :data:`UNSET`, so that
+    :func:`from_args` can tell a given value from a default one."""
     group = parser.add_argument_group(cls.__name__)
     seen = set(skip)
     for f, tp, default in _walk(base if base is not None else cls()):
@@ -112,7 +128,7 @@ def add_arguments(
         inner, optional = _unwrap_optional(tp)
         required = f.metadata.get("required", False)
         shown = format_size(default) if inner == tuple[int, int] and default else default
-        told = "required" if required else f"default: {shown}"
+        told = "required" if required else f"default: {shown}{f', {unset}' if unset else ''}"
         help_text = f"{f.metadata.get('help', '')} ({told})"
         choices = f.metadata.get("choices")
         if typing.get_origin(inner) is typing.Literal:
@@ -123,7 +139,7 @@ def add_arguments(
                 dest=f.name,
                 action=argparse.BooleanOptionalAction,
                 required=required,
-                default=default,
+                default=UNSET if unset else default,
                 help=help_text,
             )
         elif typing.get_origin(inner) is list:
@@ -134,7 +150,7 @@ def add_arguments(
                 type=_parser_for(elem),
                 nargs="*",
                 required=required,
-                default=default,
+                default=UNSET if unset else default,
                 help=help_text,
             )
         else:
@@ -143,7 +159,7 @@ def add_arguments(
                 *flags,
                 dest=f.name,
                 type=_or_none(parse) if optional and not (choices or required) else parse,
-                default=default,
+                default=UNSET if unset else default,
                 choices=choices,
                 required=required,
                 help=help_text,
@@ -153,8 +169,8 @@ def add_arguments(
 def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any], base: C | None = None) -> C:
     """Build ``cls`` (and its nested configs) from parsed flags or a dict saved by to_dict.
 
-    Keys that are missing keep the default (of ``base``, else of ``cls()``), so adding a field
-    never breaks an old run record.
+    Keys that are missing or :data:`UNSET` keep the default (of ``base``, else of ``cls()``),
+    so adding a field never breaks an old run record.
     """
     values = vars(ns) if isinstance(ns, argparse.Namespace) else ns
     base = base if base is not None else cls()
@@ -165,7 +181,7 @@ def from_args(cls: type[C], ns: argparse.Namespace | dict[str, Any], base: C | N
         if dataclasses.is_dataclass(tp):
             nested = values.get(f.name) if isinstance(values.get(f.name), dict) else values
             kwargs[f.name] = from_args(tp, nested, getattr(base, f.name))
-        elif f.name in values:
+        elif f.name in values and values[f.name] is not UNSET:
             value = values[f.name]
             inner, _ = _unwrap_optional(tp)
             if value is not None and inner == tuple[int, int]:

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from conftest import write_coloured_scene
-from mapsam.adaptation.config import AdaptConfig, ReplayConfig
+from mapsam.adaptation.config import AdaptConfig, ReplayConfig, recipe
 from mapsam.adaptation.layout import RECORD_FILE, checkpoint_path
 from mapsam.adaptation.record import score, score_teacher
 from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
@@ -50,11 +50,11 @@ def test_replay_pool_splits_the_buffer_over_earlier_scenes():
         [("c", i) for i in range(5)],
     ]
     source = [("s", i) for i in range(40)]
-    pool = replay_pool(earlier, source, ReplayConfig(replay=20, source_fraction=0.1))
+    pool = replay_pool(earlier, source, ReplayConfig(replay=20, source_fraction=0.1, mix=1.0))
     names = [p[0] for p in pool]
     assert names.count("a") == 7 and names.count("b") == 7 and names.count("c") == 5
     assert names.count("s") == 4
-    assert replay_pool([], source, ReplayConfig(source_fraction=0)) == []
+    assert replay_pool([], source, ReplayConfig(source_fraction=0, mix=1.0)) == []
     assert replay_pool(earlier, source, ReplayConfig(mix=0)) == [], "replay off: no pool"
 
 
@@ -100,15 +100,22 @@ def inputs(tmp_path_factory):
     return scenes, source, labels_run, ckpt
 
 
-def config(labels_run: Path, **replay) -> AdaptConfig:
-    return AdaptConfig(
-        recipe="sequential-replay",
+def config(
+    labels_run: Path | None, name: str = "sequential-replay", mix: float | None = None, **changes
+) -> AdaptConfig:
+    """The recipe ``name`` on the tiny scenes (a small pool; ``mix`` the recipe's unless given)."""
+    start = recipe(name)
+    mix = start.replay.mix if mix is None else mix
+    replay = ReplayConfig(replay=4, source_fraction=0.5, mix=mix)
+    return dataclasses.replace(
+        start,
         labels="refined",
         labels_from=labels_run,
         scene=SceneConfig(size=SIZE),
         train=TrainConfig(epochs=2, batch_size=4, lr=1e-3, device="cpu"),
-        replay=ReplayConfig(replay=4, source_fraction=0.5, **replay),
+        replay=replay,
         rounds=1,
+        **changes,
     )
 
 
@@ -343,8 +350,7 @@ def test_independent_mode_starts_every_scene_from_the_source_weights(inputs, tmp
     from mapsam.adaptation.layout import MODELS_DIR
 
     scenes, source, labels_run, ckpt = inputs
-    cfg = config(labels_run)
-    cfg.recipe = "thesis"
+    cfg = config(labels_run, "thesis")
     both = adapt_sequence(scenes, ckpt, tmp_path / "both", cfg, [source], [source])
     alone = adapt_sequence(scenes[1:], ckpt, tmp_path / "alone", cfg, [source], [source])
     # The second scene's model is what training on it alone from the source gives.
@@ -433,7 +439,7 @@ def test_bn_only_training_keeps_every_source_weight_and_adapts_per_domain(inputs
     # Nothing the source domain uses moved: every weight and statistic is the checkpoint's.
     assert _same_weights(adapted.model.state_dict(), load_checkpoint(ckpt).model.state_dict())
     assert rec["final"]["source_val"] == rec["baseline"]["source_val"]
-    assert AdaptConfig(recipe="bn-domain").resolved().merge == 1, "kept whole"
+    assert recipe("bn-domain").merge == 1, "kept whole"
     stats = adapted.bn_domains["target_0"]
     own = adapted.model.state_dict()
     scale = [k for k in stats if k.endswith(".weight")]
@@ -462,8 +468,7 @@ def test_blended_batch_norm_holds_statistics_the_share_of_the_way_to_the_scene(i
     source_net = load_checkpoint(ckpt).model.state_dict()
     domain = {}
     for share in (0.0, 0.5, 1.0):
-        cfg = config(labels_run)
-        cfg.recipe, cfg.stats_share, cfg.bn_lr = "bn-blend", share, 1e-2
+        cfg = config(labels_run, "bn-blend", stats_share=share, bn_lr=1e-2)
         rec = adapt_sequence(scenes[:1], ckpt, tmp_path / f"run{share}", cfg, [source], [source])
         assert rec["config"]["bn"] == "blend" and rec["config"]["train_params"] == "bn"
         adapted = load_checkpoint(tmp_path / f"run{share}" / MODELS_DIR / "target_0.pt")
@@ -478,7 +483,7 @@ def test_blended_batch_norm_holds_statistics_the_share_of_the_way_to_the_scene(i
     scale = [k for k in domain[0.0] if k.endswith(".weight")]
     assert any(not torch.equal(domain[0.0][k], source_net[k]) for k in scale), "scale trained"
     with pytest.raises(InputError, match=r"--stats-share 1\.5: must be in"):
-        AdaptConfig(stats_share=1.5).resolved()
+        AdaptConfig(stats_share=1.5).validate()
 
 
 def test_only_independent_labelling_is_spread_over_workers(inputs):
@@ -489,13 +494,12 @@ def test_only_independent_labelling_is_spread_over_workers(inputs):
 
     _, _, labels_run, _ = inputs
     ray = ExecutorConfig(executor="ray")
-    cfg = config(None)
+    cfg = config(None).validate()
     with pytest.raises(InputError, match="--mode sequential labels each scene with the model"):
-        parallel_labelling(cfg.resolved(), ray)
-    assert not parallel_labelling(cfg.resolved(), ExecutorConfig())
-    cfg.recipe = "thesis"
-    assert parallel_labelling(cfg.resolved(), ray)
-    assert not parallel_labelling(config(labels_run).resolved(), ray), "--labels-from: nothing"
+        parallel_labelling(cfg, ray)
+    assert not parallel_labelling(cfg, ExecutorConfig())
+    assert parallel_labelling(config(None, "thesis").validate(), ray)
+    assert not parallel_labelling(config(labels_run).validate(), ray), "--labels-from: nothing"
 
 
 def test_routed_batch_norm_normalises_replay_frames_by_their_own_statistics():
@@ -554,8 +558,7 @@ def test_independent_mode_with_mix_replays_source_frames_only(inputs, tmp_path):
     from mapsam.adaptation.layout import MODELS_DIR
 
     scenes, source, labels_run, ckpt = inputs
-    cfg = config(labels_run, mix=1.0)
-    cfg.recipe = "thesis"
+    cfg = config(labels_run, "thesis", mix=1.0)
     both = adapt_sequence(scenes, ckpt, tmp_path / "both", cfg, [source], [source])
     assert [s["replay_frames"] for s in both["steps"]] == [5, 5], "source only, no earlier scene"
     adapt_sequence(scenes[1:], ckpt, tmp_path / "alone", cfg, [source], [source])
@@ -570,8 +573,7 @@ def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp
     from mapsam.report.adaptation import adaptation_table
 
     scenes, source, labels_run, ckpt = inputs
-    cfg = config(labels_run)
-    cfg.recipe = "thesis"
+    cfg = config(labels_run, "thesis")
     rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "half", cfg, [source], [source])
     step = rec["steps"][0]
     assert step["merge"] == 0.5, "the independent mode's default share"
@@ -623,38 +625,42 @@ def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp
 # -- recipes, per-domain heads, relabelling rounds ---------------------------------------------
 
 
-def test_recipes_set_their_settings_together_and_given_flags_override():
+def test_recipes_are_whole_configs_and_given_values_override():
     from mapsam.adaptation.config import RECIPES
 
-    default = AdaptConfig().resolved()
-    assert default.recipe == "bn-domain"
+    default = AdaptConfig().validate()
+    assert default.recipe == "bn-domain" and default == RECIPES["bn-domain"]
     assert (default.mode, default.bn, default.train_params) == ("independent", "domain", "bn")
     assert (default.merge, default.replay.mix, default.augment.crop) == (1.0, 0.0, 0.5)
     assert (default.train.loss, default.rounds) == ("plain", 1)
     assert (default.augment.classmix, default.pixel_weight, default.holdout) == (0.5, "none", 0)
-    assert AdaptConfig(recipe="bn-blend").resolved().augment.classmix == 0, "only bn-domain's"
+    assert recipe("bn-blend").augment.classmix == 0, "only bn-domain's"
     mixless = AdaptConfig(augment=dataclasses.replace(AdaptConfig().augment, classmix=0.0))
-    assert mixless.resolved().augment.classmix == 0, "a given --classmix 0 overrides"
-    thesis = AdaptConfig(recipe="thesis").resolved()
+    assert mixless.validate().augment.classmix == 0, "a given --classmix 0 overrides"
+    thesis = recipe("thesis").validate()
     assert (thesis.train_params, thesis.merge, thesis.train.loss) == ("all", 0.5, "balanced")
-    for name, recipe in RECIPES.items():  # every recipe runs as it is: none refuses itself
-        cfg = AdaptConfig(recipe=name).resolved()
-        assert (cfg.mode, cfg.train_params, cfg.replay.mix) == (
-            recipe.mode, recipe.train_params, recipe.mix)  # fmt: skip
+    for name, whole in RECIPES.items():  # every recipe runs as it is: none refuses itself
+        assert whole.recipe == name and recipe(name).validate() == whole
+    changed = recipe("thesis")
+    changed.train.epochs = 99
+    assert RECIPES["thesis"].train.epochs == 10, "a recipe's copy is the caller's own"
+    with pytest.raises(InputError, match="--recipe nope: unknown"):
+        recipe("nope")
     # A given value overrides the recipe's, the rest stays the recipe's.
-    over = AdaptConfig(recipe="sequential-replay", merge=0.7).resolved()
+    over = dataclasses.replace(recipe("sequential-replay"), merge=0.7).validate()
     assert (over.mode, over.merge, over.replay.mix) == ("sequential", 0.7, 1.0)
     # Batches of 2 are refused only where the recipe replays (batch norm needs 2 own frames).
     small = TrainConfig(batch_size=2)
-    assert AdaptConfig(train=small).resolved().train.batch_size == 2
+    assert AdaptConfig(train=small).validate().train.batch_size == 2
     with pytest.raises(InputError, match=r"--batch-size 2 with --mix 1 \(from --recipe sequen"):
-        AdaptConfig(recipe="sequential-replay", train=small).resolved()
+        dataclasses.replace(recipe("sequential-replay"), train=small).validate()
     # A contradiction names both flags and where each came from.
     with pytest.raises(InputError) as e:
-        AdaptConfig(replay=ReplayConfig(mix=1.0)).resolved()
+        AdaptConfig(replay=ReplayConfig(mix=1.0)).validate()
     assert "--train-params bn (from --recipe bn-domain)" in str(e.value)
     assert "--mix 1 (given)" in str(e.value)
-    assert AdaptConfig(recipe="bn-domain", train_params="all", merge=0.5).resolved().merge == 0.5
+    whole = dataclasses.replace(recipe("bn-domain"), train_params="all", merge=0.5)
+    assert whole.validate().merge == 0.5
 
 
 def test_cli_adapt_states_its_recipe_and_refuses_contradictions(inputs, tmp_path, capsys):
@@ -670,6 +676,10 @@ def test_cli_adapt_states_its_recipe_and_refuses_contradictions(inputs, tmp_path
     assert main([*args, "--train-params", "bn-head", "--bn", "frozen"]) == 2
     err = capsys.readouterr().err
     assert "--train-params bn-head (given)" in err and "--bn frozen (given)" in err
+    # the recipe's values hold where no flag is given, a flag given overrides its own setting
+    assert main([*args, "--recipe", "sequential-replay", "--train-params", "bn"]) == 2
+    err = capsys.readouterr().err
+    assert "--train-params bn (given)" in err and "--mix 1 (from --recipe sequential-replay)" in err
     assert not out.exists(), "refused before the folder was made"
 
 
@@ -678,8 +688,7 @@ def test_head_domain_keeps_the_source_network_and_a_head_per_domain(inputs, tmp_
     from mapsam.segmentation.inference import Labeler
 
     scenes, source, labels_run, ckpt = inputs
-    cfg = config(labels_run)
-    cfg.recipe, cfg.bn_lr, cfg.head_lr = "head-domain", 1e-2, 1e-2
+    cfg = config(labels_run, "head-domain", bn_lr=1e-2, head_lr=1e-2)
     rec = adapt_sequence(scenes[:1], ckpt, tmp_path / "run", cfg, [source], [source])
     assert rec["recipe"] == "head-domain" and rec["config"]["train_params"] == "bn-head"
     adapted = load_checkpoint(tmp_path / "run" / MODELS_DIR / "target_0.pt")
@@ -717,8 +726,8 @@ def test_a_second_round_labels_with_the_adapted_network_and_resumes(inputs, tmp_
     run_cfg.frames.every = 2
     run_cfg.map.voxel_size = 0.1
     write_json(tmp_path / "pipeline.json", to_dict(run_cfg))
-    cfg = config(labels_run)
-    cfg.recipe, cfg.rounds, cfg.labels = "bn-blend", 2, "pseudo"
+    cfg = config(labels_run, "bn-blend")
+    cfg.rounds, cfg.labels = 2, "pseudo"
     cfg.pipeline_config, cfg.bn_lr = tmp_path / "pipeline.json", 1e-2
     whole = adapt_sequence(scenes[:1], ckpt, tmp_path / "whole", cfg, [source], [source])
     first, second = whole["steps"][0]["rounds"]

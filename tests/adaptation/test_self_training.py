@@ -111,7 +111,7 @@ def test_a_classmix_share_outside_0_1_is_refused_before_training():
     with pytest.raises(InputError, match=r"--classmix 2"):
         OnlineConfig(augment=AugmentConfig(classmix=2.0)).validate()
     with pytest.raises(InputError, match=r"--classmix 1.5 \(given\)"):
-        AdaptConfig(augment=AugmentConfig(crop=None, classmix=1.5)).resolved()
+        AdaptConfig(augment=AugmentConfig(crop=0.5, classmix=1.5)).validate()
 
 
 def test_hold_out_takes_the_last_frames_with_a_gap():

@@ -1,25 +1,27 @@
 """Settings of continual adaptation (``mapsam adapt``) and of the online loop (``mapsam online``).
 
-``mapsam adapt`` runs a named recipe (:data:`RECIPES`), nerfstudio-style: the protocol, batch
-norm, the trained parameters, merging, replay and the crop share that work together, set
-together; a flag given for one of them overrides the recipe. The default, ``bn-domain``, is the
-setting measured best (docs/adaptation.md): every scene from the source model, only batch norm's
-scale and shift trained and kept per domain, so the source domain runs the source network.
-Training otherwise follows the thesis code (Adam, batch 4, 10 epochs, no schedule, no weight
-decay) and, for the sequential recipe, Liu et al.'s replay (a buffer of 100 frames spread over
-earlier scenes plus 10% of the source set, mixed 1:1 with the current scene's frames).
+``mapsam adapt`` runs a named recipe (:data:`RECIPES`), nerfstudio-style: each recipe is a
+whole :class:`AdaptConfig` whose protocol, batch norm, trained parameters, merging, replay and
+augmentation work together, and a flag given overrides the recipe's value. The default,
+``bn-domain``, is the setting measured best (docs/adaptation.md): every scene from the source
+model, only batch norm's scale and shift trained and kept per domain, so the source domain runs
+the source network. Training otherwise follows the thesis code (Adam, batch 4, 10 epochs, no
+schedule, no weight decay) and, for the sequential recipe, Liu et al.'s replay (a buffer of 100
+frames spread over earlier scenes plus 10% of the source set, mixed 1:1 with the current
+scene's frames).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, get_args
 
 from mapsam.config import option
+from mapsam.data.rosbag.options import BagSync, BagTopics
 from mapsam.data.scene_config import SceneConfig
 from mapsam.errors import InputError
 from mapsam.mapping.config import MapConfig
@@ -41,9 +43,8 @@ PixelWeight = Literal["none", "confidence"]
 """How much each label pixel teaches: equally, or by the map's confidence in it."""
 
 
-def _adapt_train(loss: LossKind | None = None) -> TrainConfig:
-    """The thesis code's fine-tuning: Adam 1e-5, batch 4, 10 epochs, no schedule, no decay;
-    the loss is the recipe's unless given."""
+def _adapt_train(loss: LossKind = "plain") -> TrainConfig:
+    """The thesis code's fine-tuning: Adam 1e-5, batch 4, 10 epochs, no schedule, no decay."""
     return TrainConfig(
         epochs=10, batch_size=4, lr=1e-5, weight_decay=0.0, poly_power=0.0, loss=loss
     )
@@ -57,14 +58,14 @@ class ReplayConfig:
     source_fraction: float = option(
         0.1, "share of the source training frames added to the replay pool (0 = none)"
     )
-    mix: float | None = option(
-        None,
+    mix: float = option(
+        0.0,
         "replay frames drawn per current-scene frame (1 = Liu et al.'s 1:1; 0 = no replay; in "
-        "the independent mode source frames only); default: the recipe's",
+        "the independent mode source frames only)",
     )
 
     def validate(self) -> ReplayConfig:
-        if self.replay < 0 or (self.mix or 0) < 0 or not 0 <= self.source_fraction <= 1:
+        if self.replay < 0 or self.mix < 0 or not 0 <= self.source_fraction <= 1:
             raise InputError(
                 f"replay {self.replay}, mix {self.mix}, source fraction {self.source_fraction}: "
                 "need replay >= 0, mix >= 0 and a source fraction in [0, 1]"
@@ -72,62 +73,40 @@ class ReplayConfig:
         return self
 
 
-@dataclass(frozen=True)
-class Recipe:
-    """A named adaptation setting: the choices that only work together, set together."""
-
-    mode: AdaptMode
-    bn: BNMode
-    train_params: TrainedParams
-    merge: float
-    mix: float
-    crop: float
-    loss: LossKind
-    summary: str
-    pixel_weight: PixelWeight = "none"
-    classmix: float = 0.0
-    holdout: float = 0.0
-    l2sp: float = 0.0
-
-
-RECIPES: dict[str, Recipe] = {
-    "bn-domain": Recipe(
-        "independent", "domain", "bn", 1.0, 0.0, 0.5, "plain",
+RECIPE_SUMMARIES: dict[str, str] = {
+    "bn-domain": (
         "each scene from the source model, only batch norm's scale and shift trained and kept "
         "per domain, half crops, unweighted loss, half the frames ClassMixed with another of "
         "the scene: the measured best (ClassMix: +9.9 against +8.1 on the mean of nine unseen "
-        "scenes, more on eight; nothing lost on the source)",
-        classmix=0.5,
+        "scenes, more on eight; nothing lost on the source)"
     ),
-    "bn-blend": Recipe(
-        "independent", "blend", "bn", 1.0, 0.0, 0.5, "plain",
+    "bn-blend": (
         "as bn-domain, but batch norm's statistics set once half-way from the source's to the "
         "scene's and held while scale and shift train: the safer choice where the source "
         "model is already good for the place (measured: fewer scenes lost, less gain where "
-        "the source model is weak)",
+        "the source model is weak)"
     ),
-    "head-domain": Recipe(
-        "independent", "domain", "bn-head", 1.0, 0.0, 0.5, "plain",
+    "head-domain": (
         "as bn-domain, and the decoder head trained and kept per domain too (takes in more of "
-        "the labels, their mistakes too: measured below bn-domain)",
+        "the labels, their mistakes too: measured below bn-domain)"
     ),
-    "thesis": Recipe(
-        "independent", "domain", "all", 0.5, 0.0, 0.5, "balanced",
+    "thesis": (
         "the thesis code's protocol: each scene from the source model, every weight trained, "
-        "kept half-way to the source (WiSE-FT), batch norm per domain",
+        "kept half-way to the source (WiSE-FT), batch norm per domain"
     ),
-    "sequential-replay": Recipe(
-        "sequential", "domain", "all", 1.0, 1.0, 0.5, "balanced",
+    "sequential-replay": (
         "scene after scene from the weights adapted so far, every weight trained, earlier "
-        "scenes and source frames replayed 1:1, batch norm per domain",
+        "scenes and source frames replayed 1:1, batch norm per domain"
     ),
-}  # fmt: skip
+}
+"""Each recipe of :data:`RECIPES` in a sentence (``mapsam adapt --help``)."""
 DEFAULT_RECIPE = "bn-domain"
 RECIPE_FIELDS = (
     "mode", "bn", "train_params", "merge", "mix", "crop", "loss", "pixel_weight", "classmix",
     "holdout", "l2sp",
 )  # fmt: skip
-"""The settings a recipe sets; a flag given for one of them overrides the recipe's."""
+"""The settings the recipes differ in, named as their flags; a contradiction among them names
+where each value came from."""
 
 
 BN_LR, HEAD_LR = 1e-3, 1e-4
@@ -139,68 +118,72 @@ BN_LR_HELP = (
 HEAD_LR_HELP = "learning rate of the decoder head under --train-params bn-head"
 
 
-def _recipe_help() -> str:
-    return "; ".join(f"{name}: {r.summary}" for name, r in RECIPES.items())
+def recipe_help() -> str:
+    """Every recipe in a sentence, for the help of ``--recipe``."""
+    return "; ".join(f"{name}: {summary}" for name, summary in RECIPE_SUMMARIES.items())
 
 
 @dataclass
 class AdaptConfig:
     """Fine-tuning DeepLabV3 scene after scene on its own pseudo or refined labels.
 
-    The settings that a recipe sets (:data:`RECIPE_FIELDS`) are None here until
-    :meth:`resolved` fills them from ``recipe``; a value given for one overrides the recipe."""
+    The defaults are the default recipe's; every recipe of :data:`RECIPES` is a whole instance
+    (:func:`recipe` gives a copy to change), and ``recipe`` names the one a config started
+    from."""
 
-    recipe: str = option(DEFAULT_RECIPE, _recipe_help(), choices=tuple(RECIPES))
-    mode: AdaptMode | None = option(
-        None,
+    recipe: str = option(
+        DEFAULT_RECIPE, "the recipe the other flags start from: " + recipe_help(),
+        choices=tuple(RECIPE_SUMMARIES),
+    )  # fmt: skip
+    mode: AdaptMode = option(
+        "independent",
         "sequential: each scene starts from the weights adapted so far, with replay; "
         "independent: each scene from the source checkpoint, no replay unless --mix is given "
-        "(the thesis code); default: the recipe's",
+        "(the thesis code)",
     )
-    bn: BNMode | None = option(
-        None,
+    bn: BNMode = option(
+        "domain",
         "batch norm: blend = statistics estimated once on the scene's training frames, taken "
         "--stats-share of the way from the source's and held while training; domain = "
         "statistics that follow the training batches; both stored per domain beside the "
         "source's and picked by the scene at inference; adapt = one set that follows "
-        "training; frozen = the source statistics throughout; default: the recipe's",
+        "training; frozen = the source statistics throughout",
     )
     stats_share: float = option(
         0.5,
         "under --bn blend: the share of the way from the source's batch-norm statistics to "
         "the scene's own (0 = the source's, 1 = the scene's alone, as AdaBN)",
     )
-    train_params: TrainedParams | None = option(
-        None,
+    train_params: TrainedParams = option(
+        "bn",
         "which weights a scene trains: all; bn = only batch norm's scale and shift, kept per "
         "domain beside its statistics; bn-head = those and the decoder head, kept per domain "
         "(both need --bn blend or domain and no replay, so nothing the source domain uses "
-        "changes); default: the recipe's",
+        "changes)",
     )
     bn_lr: float = option(BN_LR, BN_LR_HELP)
     head_lr: float = option(HEAD_LR, HEAD_LR_HELP)
-    l2sp: float | None = option(
-        None,
+    l2sp: float = option(
+        0.0,
         "L2-SP: weight of the pull of the per-domain weights other than batch norm's (the "
         "decoder head under --train-params bn-head) towards the source's, sum of squared "
-        "differences (0 = off); default: the recipe's",
+        "differences (0 = off)",
     )
-    pixel_weight: PixelWeight | None = option(
-        None,
+    pixel_weight: PixelWeight = option(
+        "none",
         "how much each label pixel teaches: none = all alike; confidence = its loss scaled by "
         "the map's confidence in the pixel's class (the rendered posterior; a pixel SAM "
-        "relabelled takes --relabelled-weight), so pixels the map is unsure of teach less; "
-        "default: the recipe's",
+        "relabelled takes --relabelled-weight), so pixels the map is unsure of teach less",
     )
     relabelled_weight: float = option(
         1.0, "under --pixel-weight confidence: the weight of a pixel refinement relabelled"
     )
-    holdout: float | None = option(
-        None,
+    holdout: float = option(
+        0.0,
         "share of a scene's labelled training frames held out (the last ones, a gap of "
         "--holdout-gap frames before them) to choose, without GT, the epoch the scene keeps: "
         "the one whose network agrees best with the held-out labels beyond chance (0 = train "
-        "on all, keep the last epoch); default: the recipe's",
+        "on all, keep the last epoch)",
     )
     fallback: bool = option(
         False,
@@ -217,11 +200,10 @@ class AdaptConfig:
         "under --fallback: mIoU points beyond chance by which an epoch must agree better with "
         "the held-out labels than the starting network to be kept",
     )
-    merge: float | None = option(
-        None,
+    merge: float = option(
+        1.0,
         "share of the way from a scene's starting weights to its trained ones that the adapted "
-        "network keeps (weight-space ensembling, WiSE-FT; 1 = the trained weights); default: "
-        "the recipe's",
+        "network keeps (weight-space ensembling, WiSE-FT; 1 = the trained weights)",
     )
     rounds: int = option(
         1,
@@ -243,36 +225,30 @@ class AdaptConfig:
     )
     scene: SceneConfig = field(default_factory=SceneConfig)
     train: TrainConfig = field(default_factory=_adapt_train)
-    augment: AugmentConfig = field(
-        default_factory=lambda: AugmentConfig(crop=None, classmix=None)  # the recipe's
-    )
+    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(crop=0.5, classmix=0.5))
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
-    def given(self) -> dict[str, object]:
-        """The recipe settings given explicitly (not None), by field name."""
-        values = {
+    def recipe_values(self) -> dict[str, object]:
+        """The settings the recipes differ in (:data:`RECIPE_FIELDS`), by flag name."""
+        return {
             "mode": self.mode, "bn": self.bn, "train_params": self.train_params,
             "merge": self.merge, "mix": self.replay.mix, "crop": self.augment.crop,
             "loss": self.train.loss, "pixel_weight": self.pixel_weight,
             "classmix": self.augment.classmix, "holdout": self.holdout, "l2sp": self.l2sp,
         }  # fmt: skip
-        return {k: v for k, v in values.items() if v is not None}
 
-    def resolved(self) -> AdaptConfig:
-        """A copy with every recipe setting filled in (the recipe's unless given) and checked
-        together; a contradiction names both flags and where each value came from."""
-        if self.recipe not in RECIPES:
-            raise InputError(f"--recipe {self.recipe}: unknown (one of {', '.join(RECIPES)})")
-        recipe = RECIPES[self.recipe]
-        given = self.given()
-        value = {k: given.get(k, getattr(recipe, k)) for k in RECIPE_FIELDS}
+    def validate(self) -> AdaptConfig:
+        """The settings checked together; a contradiction names both flags and whether each
+        value was given or came with ``recipe``."""
+        value = self.recipe_values()
+        start = recipe(self.recipe).recipe_values()
 
         def describe(name: str) -> str:
             shown = f"{value[name]:g}" if isinstance(value[name], float) else value[name]
-            origin = "given" if name in given else f"from --recipe {self.recipe}"
+            origin = f"from --recipe {self.recipe}" if value[name] == start[name] else "given"
             return f"--{name.replace('_', '-')} {shown} ({origin})"
 
-        replay = dataclasses.replace(self.replay, mix=value["mix"]).validate()
+        self.replay.validate()
         per_domain = value["train_params"] != "all"
         if per_domain and value["bn"] not in PER_DOMAIN_BN:
             raise InputError(
@@ -319,21 +295,37 @@ class AdaptConfig:
             raise InputError(
                 f"{describe('l2sp')}, --relabelled-weight {self.relabelled_weight:g}: must be >= 0"
             )
-        return dataclasses.replace(
-            self,
-            mode=value["mode"],
-            bn=value["bn"],
-            train_params=value["train_params"],
-            merge=value["merge"],
-            pixel_weight=value["pixel_weight"],
-            holdout=value["holdout"],
-            l2sp=value["l2sp"],
-            replay=replay,
-            augment=dataclasses.replace(
-                self.augment, crop=value["crop"], classmix=value["classmix"]
-            ),
-            train=dataclasses.replace(self.train, loss=value["loss"]),
-        )
+        return self
+
+
+def _no_classmix() -> AugmentConfig:
+    return AugmentConfig(crop=0.5, classmix=0.0)
+
+
+RECIPES: dict[str, AdaptConfig] = {
+    "bn-domain": AdaptConfig(),
+    "bn-blend": AdaptConfig(recipe="bn-blend", bn="blend", augment=_no_classmix()),
+    "head-domain": AdaptConfig(
+        recipe="head-domain", train_params="bn-head", augment=_no_classmix()
+    ),
+    "thesis": AdaptConfig(
+        recipe="thesis", train_params="all", merge=0.5, augment=_no_classmix(),
+        train=_adapt_train("balanced"),
+    ),
+    "sequential-replay": AdaptConfig(
+        recipe="sequential-replay", mode="sequential", train_params="all",
+        replay=ReplayConfig(mix=1.0), augment=_no_classmix(), train=_adapt_train("balanced"),
+    ),
+}  # fmt: skip
+"""The named recipes, each a whole config (:data:`RECIPE_SUMMARIES` says what each is for)."""
+assert tuple(RECIPES) == tuple(RECIPE_SUMMARIES)
+
+
+def recipe(name: str) -> AdaptConfig:
+    """A copy of the recipe ``name``, to change with flags or ``dataclasses.replace``."""
+    if name not in RECIPES:
+        raise InputError(f"--recipe {name}: unknown (one of {', '.join(RECIPES)})")
+    return copy.deepcopy(RECIPES[name])
 
 
 @dataclass
@@ -415,7 +407,7 @@ class OnlineConfig:
 @dataclass
 class OnlineRunConfig:
     """Everything ``mapsam online`` is told: the model it starts from, the loop, the map,
-    refinement and SAM."""
+    refinement and SAM, and how the stream is read (a scene's size, a bag's topics)."""
 
     checkpoint: Path | None = option(None, "the model to start from", required=True)
     bn_domain: str = option(
@@ -427,17 +419,24 @@ class OnlineRunConfig:
     map: MapConfig = field(default_factory=MapConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
     sam: SamConfig = field(default_factory=SamConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    topics: BagTopics = field(default_factory=BagTopics)
+    sync: BagSync = field(default_factory=BagSync)
+
+    def validate(self) -> OnlineRunConfig:
+        """The loop's and the map's settings checked, before any frame is read."""
+        self.online.validate()
+        self.map.validate()  # a stream has no scene to choose --voxel auto from
+        return self
 
 
 def add_online_arguments(p: argparse.ArgumentParser, out_required: bool = True) -> None:
-    """The stream, the output and every setting of :class:`OnlineRunConfig`, the scene and the
-    bag topics, as flags (``mapsam online`` and ``mapsam bench online``)."""
+    """The stream, the output and every setting of :class:`OnlineRunConfig` as flags (``mapsam
+    online`` and ``mapsam bench online``)."""
     from mapsam.config import add_arguments
-    from mapsam.data.rosbag.options import BagSync, BagTopics
 
     p.add_argument("source", help="scene folder (ScanNet layout) or ROS 1 / ROS 2 bag")
     p.add_argument("--out", required=out_required, help="folder for model.pt, map and online.json")
-    add_arguments(p, SceneConfig)
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument(
         "--rerun", action="store_true",
@@ -451,5 +450,3 @@ def add_online_arguments(p: argparse.ArgumentParser, out_required: bool = True) 
     # a stream has no epochs and no known length for a learning-rate schedule
     skip = ("epochs", "workers", "poly_power", "warmup_steps")
     add_arguments(p, OnlineRunConfig, skip=skip)
-    add_arguments(p, BagTopics)
-    add_arguments(p, BagSync)

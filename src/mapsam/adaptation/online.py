@@ -24,7 +24,7 @@ import dataclasses
 import itertools
 import threading
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -426,21 +426,21 @@ class StreamWatch(Protocol):
 
 
 def run_online(
-    source: Iterable[Frame],
     run_cfg: OnlineRunConfig,
-    out: Path,
     source_path: str | Path,
+    out: Path,
     max_frames: int | None = None,
     watch: Callable[[str], AbstractContextManager[StreamWatch]] | None = None,
 ) -> dict[str, Any]:
-    """Stream ``source`` (a Scene or a BagSource, read from ``source_path``) once through the
-    loop into the owned folder ``out``: the adapted model, the map and the record
-    (:mod:`mapsam.adaptation.layout`); returns the record. ``watch(domain)``, when given, opens
-    what sees every frame go by."""
+    """Stream the scene folder or bag at ``source_path`` once through the loop into the owned
+    folder ``out``: the adapted model, the map and the record (:mod:`mapsam.adaptation.layout`);
+    returns the record. Every setting is checked before a frame is read. ``watch(domain)``, when
+    given, opens what sees every frame go by."""
     from mapsam.adaptation.layout import MODEL_FILE, ONLINE_KIND, ONLINE_RECORD
     from mapsam.adaptation.sequence import save_model
     from mapsam.config import to_dict
     from mapsam.data.scannet import Scene
+    from mapsam.data.stream_source import open_stream
     from mapsam.device import pick_device, seed_everything
     from mapsam.io import write_json
     from mapsam.output_folder import owned_folder
@@ -452,8 +452,8 @@ def run_online(
 
     if max_frames is not None and max_frames < 1:
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
-    cfg = run_cfg.online.validate()
-    run_cfg.map.validate()  # before any work: a stream has no scene to choose --voxel auto from
+    cfg = run_cfg.validate().online
+    source = open_stream(source_path, run_cfg.scene, run_cfg.topics, run_cfg.sync)
     device = pick_device(cfg.train.device)
     seed_everything(cfg.train.seed)
     ckpt = load_checkpoint(run_cfg.checkpoint, device=device)

@@ -25,10 +25,9 @@ def replay_pool(
 ) -> list[LabelledFrame]:
     """``cfg.replay`` frames split evenly over the earlier scenes (each scene's share spread
     over its frames), then ``cfg.source_fraction`` of the source frames, spread the same way;
-    empty when ``cfg.mix`` is 0 (no replay: the pool must not even weigh the loss's classes;
-    None, the mode's default, is resolved by the caller)."""
+    empty when ``cfg.mix`` is 0 (no replay: the pool must not even weigh the loss's classes)."""
     pool: list[LabelledFrame] = []
-    if cfg.mix is not None and cfg.mix <= 0:
+    if cfg.mix <= 0:
         return pool
     if earlier and cfg.replay > 0:
         share = np.full(len(earlier), cfg.replay // len(earlier))

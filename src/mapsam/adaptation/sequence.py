@@ -445,7 +445,7 @@ def adapt_sequence(
     feeds replay and ``source_val`` scores forgetting; None takes the scenes the checkpoint's
     record names. ``executor`` labels the scenes (see :func:`parallel_labelling`)."""
     root = Path(out)
-    cfg = cfg.resolved()
+    cfg = cfg.validate()
     executor = (executor or ExecutorConfig()).validate()
     parallel = parallel_labelling(cfg, executor)
     if len(scene_dirs) == 0:

@@ -28,20 +28,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from mapsam.adaptation.config import OnlineRunConfig
     from mapsam.adaptation.online import run_online
     from mapsam.config import from_args
-    from mapsam.data.rosbag import BagSync, BagTopics
-    from mapsam.data.scene_config import SceneConfig
-    from mapsam.data.stream_source import open_stream
 
     run_cfg = from_args(OnlineRunConfig, args)
-    source = open_stream(
-        args.source, from_args(SceneConfig, args), from_args(BagTopics, args),
-        from_args(BagSync, args),
-    )  # fmt: skip
     load_before = os.getloadavg()
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="mapsam-bench-online-") as tmp:
         out = Path(args.out) if args.out else Path(tmp) / "online"
-        record = run_online(source, run_cfg, out, args.source, args.max_frames)
+        record = run_online(run_cfg, args.source, out, args.max_frames)
     wall = time.perf_counter() - start
     status, last = record["status"], record["last_third"]
     return {

@@ -18,7 +18,7 @@ HELP = (
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from mapsam.adaptation.config import AdaptConfig
+    from mapsam.adaptation.config import DEFAULT_RECIPE, RECIPES, AdaptConfig, recipe_help
     from mapsam.config import add_arguments
     from mapsam.pipeline.executor import ExecutorConfig
 
@@ -42,7 +42,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="source validation scenes, scored for forgetting (default: from the record)",
     )
-    add_arguments(p, AdaptConfig, skip=("freeze_bn",))  # --bn frozen says it
+    p.add_argument(
+        "--recipe", default=DEFAULT_RECIPE, choices=tuple(RECIPES),
+        help=f"the recipe the other flags start from: {recipe_help()} (default: %(default)s)",
+    )  # fmt: skip
+    # a flag not given keeps the --recipe's value; the help shows the default recipe's
+    unset = "unless --recipe sets another"
+    add_arguments(p, AdaptConfig, skip=("freeze_bn", "recipe"), unset=unset)  # --bn frozen
     add_arguments(p, ExecutorConfig)  # labels the scenes of --mode independent in parallel
     p.set_defaults(run=run)
 
@@ -59,7 +65,7 @@ def kept_line(r: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mapsam.adaptation.config import AdaptConfig
+    from mapsam.adaptation.config import AdaptConfig, recipe
     from mapsam.adaptation.layout import ADAPT_KIND, FIGURE_FILE, RECORD, RECORD_FILE, TABLE_FILE
     from mapsam.adaptation.sequence import adapt_sequence
     from mapsam.config import from_args
@@ -68,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     from mapsam.pipeline.executor import ExecutorConfig
     from mapsam.report.adaptation import adaptation_figure, adaptation_table
 
-    cfg = from_args(AdaptConfig, args).resolved()  # checked before the folder is made
+    cfg = from_args(AdaptConfig, args, base=recipe(args.recipe)).validate()  # before the folder
     executor = from_args(ExecutorConfig, args).validate()
     share = f" --stats-share {cfg.stats_share:g}" if cfg.bn == "blend" else ""
     print(f"recipe {cfg.recipe}: --mode {cfg.mode} --bn {cfg.bn}{share} --train-params "

@@ -29,17 +29,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
-    """Open ``args.source`` and stream it once into ``out``; returns online.json's record."""
+    """Stream ``args.source`` once into ``out``; returns online.json's record."""
     from mapsam.adaptation.config import OnlineRunConfig
     from mapsam.adaptation.online import run_online
     from mapsam.config import from_args
-    from mapsam.data.rosbag import BagSync, BagTopics
-    from mapsam.data.scene_config import SceneConfig
-    from mapsam.data.stream_source import open_stream
 
-    run_cfg = from_args(OnlineRunConfig, args)
-    scene = from_args(SceneConfig, args)
-    source = open_stream(args.source, scene, from_args(BagTopics, args), from_args(BagSync, args))
     watch = None
     if args.rerun or args.rerun_save:
         name, save = f"online-{Path(args.source).name}", args.rerun_save
@@ -51,7 +45,7 @@ def stream(args: argparse.Namespace, out: Path) -> dict[str, Any]:
             with RerunLog(name, save) as recording:
                 yield StreamLog(recording, domain)
 
-    return run_online(source, run_cfg, out, args.source, args.max_frames, watch)
+    return run_online(from_args(OnlineRunConfig, args), args.source, out, args.max_frames, watch)
 
 
 def run(args: argparse.Namespace) -> int:
