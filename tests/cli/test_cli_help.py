@@ -8,9 +8,10 @@ import sys
 
 import pytest
 
+from mapsam.camera import format_size
 from mapsam.cli import COMMANDS, build_parser, main
 from mapsam.cli.bench import BENCHES
-from mapsam.config import _walk
+from mapsam.config import UNSET, _walk
 from mapsam.mapping.config import scene_map_config
 
 
@@ -73,7 +74,12 @@ def check_config_groups(name: str, parser: argparse.ArgumentParser, classes: dic
         expected = {f.name: default for f, _, default in _walk(base)}
         for action in group._group_actions:
             in_groups.add(action.dest)
-            assert action.default == expected[action.dest], (name, action.dest)
+            default = expected[action.dest]
+            if action.default is UNSET:  # the value comes from a base picked at run time
+                shown = format_size(default) if isinstance(default, tuple) else default
+                assert f"(default: {shown}, " in action.help, (name, action.dest)
+                continue
+            assert action.default == default, (name, action.dest)
             told = "(required)" if action.required else "(default: "
             assert told in action.help, (name, action.dest)
     return in_groups
