@@ -50,8 +50,9 @@ def command_of(argv: list[str]) -> str | None:
     return next((a for a in argv if not a.startswith("-")), None)
 
 
-def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The parser with ``command`` registered in full (every command when it is ``"*"``)."""
+def build_parser(command: str | None = None, stage: str | None = "*") -> argparse.ArgumentParser:
+    """The parser with ``command`` registered in full (every command when it is ``"*"``);
+    ``bench`` registers only the bench ``stage`` in full (all with ``"*"``)."""
     parser = argparse.ArgumentParser(
         prog="mapsam",
         description="Adapt an indoor segmentation network to a new place without human labels.",
@@ -61,7 +62,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(module_name)
         if command in (name, "*"):
-            module.register(sub)
+            module.register(sub, stage) if name == "bench" else module.register(sub)
             if name in ADOPTING:
                 sub.choices[name].add_argument(
                     "--adopt",
@@ -76,7 +77,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser(command_of(argv)).parse_args(argv)
+    command = command_of(argv)
+    stage = command_of(argv[argv.index(command) + 1 :]) if command == "bench" else None
+    args = build_parser(command, stage).parse_args(argv)
     try:
         return int(args.run(args) or 0)
     except InputError as e:
