@@ -13,6 +13,7 @@ from mapsam.cli import main
 from mapsam.data.label_folder import read_confidence, read_labels
 from mapsam.data.network_labels import fuse_probabilities
 from mapsam.data.scannet import Scene
+from mapsam.errors import InputError
 from mapsam.pipeline.reused_labels import reused_labels
 
 SIZE = (32, 24)
@@ -282,3 +283,28 @@ def test_segment_onnx_refuses_what_it_cannot_map_or_feed(
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "seg").exists()
+
+
+def test_build_labeler_gives_either_network_behind_one_interface(scene, tmp_path):
+    """``build_labeler`` is the one place a labeler is chosen: the stage and the records see
+    the same two methods whichever network it is."""
+    from mapsam.segmentation.checkpoint import save_checkpoint
+    from mapsam.segmentation.config import NetworkConfig, OnnxConfig
+    from mapsam.segmentation.frame_labeler import build_labeler
+    from mapsam.segmentation.model import build_model
+
+    conv_model(tmp_path / "m.onnx")
+    write_class_map(tmp_path / "onnx.txt", ONNX_CLASSES)
+    onnx = OnnxConfig(onnx=tmp_path / "m.onnx", classes=tmp_path / "onnx.txt")
+    save_checkpoint(tmp_path / "ck.pt", build_model("mobilenet_v3_large", pretrained=False),
+                    "mobilenet_v3_large")  # fmt: skip
+    deeplab = NetworkConfig(checkpoint=tmp_path / "ck.pt", device="cpu", batch_size=2)
+    with pytest.raises(InputError, match="--checkpoint \\(DeepLab\\) or --onnx"):
+        build_labeler(deeplab, onnx)
+    for labeler, kind in ((build_labeler(NetworkConfig(), onnx), "onnx"),
+                          (build_labeler(deeplab), "checkpoint")):  # fmt: skip
+        about = labeler.describe(scene)
+        assert kind in about and "device" in about
+        (ids, pred), *_ = labeler.predict_scene(scene, scene.frame_ids[:2])
+        assert pred.labels.shape[0] == len(ids) and pred.confidence.shape == pred.labels.shape
+    assert about["backbone"] == "mobilenet_v3_large" and about["batch_size"] == 2

@@ -48,40 +48,18 @@ def score(scene, frames: list[int], folder) -> dict:
     return {"scored_frames": len(with_gt), "evaluation": result if result["pixels"] else None}
 
 
-def load(args: argparse.Namespace, scene) -> tuple[object, dict]:
-    """The labeler the flags name (DeepLab, or the ONNX network) and what the record says of it."""
-    from mapsam.config import from_args, to_dict
-    from mapsam.errors import InputError
+def load(args: argparse.Namespace, scene):
+    """The labeler the flags name (DeepLab, or the ONNX network), its first frame tried."""
+    from mapsam.config import from_args
     from mapsam.segmentation.config import NetworkConfig, OnnxConfig
+    from mapsam.segmentation.frame_labeler import build_labeler
 
     onnx = from_args(OnnxConfig, args)
-    if onnx.onnx is None:
-        from mapsam.segmentation.inference import load_labeler
-
-        labeler, ckpt = load_labeler(from_args(NetworkConfig, args))
-        return labeler, {
-            "checkpoint": str(ckpt.path),
-            "backbone": ckpt.backbone,
-            "bn_domain": labeler.domain_for(scene),
-            "device": str(labeler.device),
-            "fp16": labeler.fp16,
-            "batch_size": labeler.batch_size,
-        }
-    if args.checkpoint is not None:
-        raise InputError("give --checkpoint (DeepLab) or --onnx (another network), not both")
-    from mapsam.io import file_sha256
-    from mapsam.segmentation.onnx_labeler import OnnxLabeler
-
-    labeler = OnnxLabeler(onnx)
-    if scene.frame_ids:  # one frame first: an output the class map cannot map fails before DIR
+    labeler = build_labeler(from_args(NetworkConfig, args), onnx)
+    if onnx.onnx is not None and scene.frame_ids:
+        # one frame first: an output the class map cannot map fails before DIR is written
         labeler.predict(scene.read_rgb(scene.frame_ids[0]))
-    return labeler, {
-        "onnx": str(labeler.path),
-        "onnx_sha256": file_sha256(labeler.path),
-        "onnx_config": to_dict(onnx),
-        "class_map": labeler.class_map,
-        "device": labeler.device,
-    }
+    return labeler
 
 
 def run(args: argparse.Namespace) -> int:
@@ -107,11 +85,11 @@ def run(args: argparse.Namespace) -> int:
     scene.check_files(frames)
     out = Path(args.out)
     with owned_folder(out, "segment"):
-        labeler, about = load(args, scene)  # once locked: a second segment here stops at once
+        labeler = load(args, scene)  # once locked: a second segment here stops at once
         seconds = stages.segment(scene, frames, out, labeler, Tally())["seconds"]
         stale = stages.remove_other_frames(out, frames, stages.labelled_files(out))
         summary = {
-            **about,
+            **labeler.describe(scene),
             "working_size": format_size(scene.working_size),
             "every": every,
             "scene": str(scene.root),

@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mapsam.camera import check_same_aspect, format_size
 from mapsam.config import to_dict
@@ -39,14 +39,18 @@ from mapsam.pipeline.reused_labels import reused_labels
 from mapsam.pipeline.stage_dir import StageDir, check_stage_folder, params_key
 from mapsam.refinement.config import preset_string
 
+if TYPE_CHECKING:  # the networks load when a run starts, not when this module is imported
+    from mapsam.refinement.segmenter import PromptableSegmenter
+    from mapsam.segmentation.inference import Labeler
+
 
 @dataclass
 class Models:
     """The networks a run needs, loaded once before any work so a bad path fails at once:
     DeepLab that labels frames (None with ``--labels-from``) and SAM that refines them."""
 
-    labeler: Any
-    sam: Any
+    labeler: Labeler | None
+    sam: PromptableSegmenter
     checkpoint_sha256: str | None
 
     @classmethod

@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from mapsam.refinement.config import RefineConfig, StrategyOptions
     from mapsam.refinement.embedding_cache import EmbeddingCache
     from mapsam.refinement.segmenter import PromptableSegmenter
-    from mapsam.segmentation.inference import Labeler
+    from mapsam.segmentation.frame_labeler import FrameLabeler
 
 MapLabels = Path | Literal["gt"] | None
 """What the map fuses: a label folder, the scene's GT, or nothing (geometry only)."""
@@ -83,8 +83,8 @@ def cached(stage: StageDir, ids: list[int], work: Callable[[list[int]], dict]) -
     return stage.finish(work(todo))
 
 
-def segment(scene: Scene, ids: list[int], out: Path, labeler: Labeler, log: FrameLog) -> dict:
-    """DeepLab labels and confidence of ``ids``."""
+def segment(scene: Scene, ids: list[int], out: Path, labeler: FrameLabeler, log: FrameLog) -> dict:
+    """The network's labels and confidence of ``ids`` (DeepLab or an ONNX network)."""
     tick = time.perf_counter()
     for batch, pred in labeler.predict_scene(scene, ids, desc=f"{scene.name}: segment"):
         conf = pred.confidence

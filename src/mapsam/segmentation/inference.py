@@ -10,7 +10,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -65,7 +65,10 @@ class Labeler:
         batch_size: int = NetworkConfig.batch_size,
         bn_domains: dict[str, dict[str, torch.Tensor]] | None = None,
         domain: str = "auto",
+        origin: dict[str, Any] | None = None,
     ) -> None:
+        self.origin = dict(origin or {})
+        """Where the network came from (its checkpoint and backbone), for records."""
         self.device = pick_device(device) if isinstance(device, str) else device
         if fp16 and self.device.type != "cuda":
             raise InputError(f"fp16 inference needs a CUDA device, not {self.device}")
@@ -77,6 +80,16 @@ class Labeler:
         self.bn_domains = dict(bn_domains or {})
         self.domain = domain
         pick_domain(self.bn_domains, domain)  # an unknown name fails here, before any work
+
+    def describe(self, scene: Scene) -> dict[str, Any]:
+        """Where the network came from and how it runs on ``scene``, for the stage record."""
+        return {
+            **self.origin,
+            "bn_domain": self.domain_for(scene),
+            "device": str(self.device),
+            "fp16": self.fp16,
+            "batch_size": self.batch_size,
+        }
 
     def domain_for(self, scene: Scene | None) -> str:
         """The batch-norm statistics used for ``scene`` (``source`` = the model's own)."""
@@ -140,7 +153,8 @@ def load_labeler(cfg: NetworkConfig) -> tuple[Labeler, Checkpoint]:
     if cfg.checkpoint is None:
         raise InputError("no DeepLab checkpoint given (--checkpoint CKPT)")
     ckpt = load_checkpoint(cfg.checkpoint, backbone=cfg.backbone, trusted=cfg.trust_checkpoint)
+    origin = {"checkpoint": str(ckpt.path), "backbone": ckpt.backbone}
     labeler = Labeler(
-        ckpt.model, cfg.device, cfg.fp16, cfg.batch_size, ckpt.bn_domains, cfg.bn_domain
+        ckpt.model, cfg.device, cfg.fp16, cfg.batch_size, ckpt.bn_domains, cfg.bn_domain, origin
     )
     return labeler, ckpt

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -119,6 +120,19 @@ class OnnxLabeler:
         scores = resize_scores(scores.astype(np.float32), working)
         probs = softmax(scores) if self.cfg.scores == "logits" else scores
         return fuse_probabilities(probs, self._nyu_of)
+
+    def describe(self, scene: Scene) -> dict[str, Any]:
+        """The network file, its digest, the input settings and the class map, for records."""
+        from mapsam.config import to_dict
+        from mapsam.io import file_sha256
+
+        return {
+            "onnx": str(self.path),
+            "onnx_sha256": file_sha256(self.path),
+            "onnx_config": to_dict(self.cfg),
+            "class_map": self.class_map,
+            "device": self.device,
+        }
 
     def predict_scene(
         self, scene: Scene, frame_ids: Sequence[int], desc: str = "segment"
