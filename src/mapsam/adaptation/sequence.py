@@ -23,7 +23,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from torch import nn
@@ -147,7 +147,7 @@ class AdaptRun:
 
     root: Path
     cfg: AdaptConfig
-    """Resolved (:meth:`AdaptConfig.resolved`)."""
+    """Checked (:meth:`AdaptConfig.validate`)."""
     ckpt: Checkpoint
     device: torch.device
     source_weights: dict[str, torch.Tensor]
@@ -248,150 +248,253 @@ def chosen(history: Sequence[dict[str, Any]], held_frames: int) -> dict[str, Any
     }
 
 
+class Mode(Protocol):
+    """How scenes follow one another (``--mode``): what a scene starts from, what it replays,
+    in which order it trains, and where its network is kept."""
+
+    scores_each_scene_on_the_source: bool
+    """Each scene's own network is scored on the source validation frames (forgetting)."""
+
+    def begin(self, run: AdaptRun, scene: Scene, checkpoint: Path, weights: Path) -> Path:
+        """Set the network up for ``scene``; returns the weights file it starts from."""
+        ...
+
+    def replayed(self, earlier: list[list[LabelledFrame]]) -> list[list[LabelledFrame]]: ...
+
+    def order_seed(self, k: int) -> int: ...
+
+    def keep(self, run: AdaptRun, step: dict[str, Any], scene: Scene, adapted: Adapted) -> None:
+        """Score and save what the scene ends with, into its ``step``."""
+        ...
+
+    def finish(self, run: AdaptRun, record: dict[str, Any], scenes: list[Scene]) -> None:
+        """After the last scene: what the run as a whole ends with."""
+        ...
+
+
+@dataclass
+class Adapted:
+    """What a scene's last round left: its domain's own parameters and the run record that
+    keys its checkpoint."""
+
+    domain: str
+    bn: BNState | None
+    run_record: dict[str, Any]
+
+
+class Independent:
+    """Every scene from the source model, alone: trained as it would be if it came first, its
+    network scored on the source and kept as ``models/<scene>.pt``."""
+
+    scores_each_scene_on_the_source = True
+
+    def begin(self, run: AdaptRun, scene: Scene, checkpoint: Path, weights: Path) -> Path:
+        run.model.load_state_dict(run.source_weights)
+        return checkpoint
+
+    def replayed(self, earlier: list[list[LabelledFrame]]) -> list[list[LabelledFrame]]:
+        return []
+
+    def order_seed(self, k: int) -> int:
+        return 0  # the order adapting the scene alone would train in
+
+    def keep(self, run: AdaptRun, step: dict[str, Any], scene: Scene, adapted: Adapted) -> None:
+        model, device = run.model, run.device
+        step["source_val_after"] = score(model, run.source_val, device)
+        if adapted.bn is not None:  # the same run under --bn adapt: adapted statistics
+            step["source_val_after_adapted_bn"] = score(model, run.source_val, device, adapted.bn)
+        kept = {adapted.domain: adapted.bn} if adapted.bn else {}
+        path = save_model(run.root / MODELS_DIR / f"{scene.name}.pt", model, run.ckpt.backbone,
+                          {**adapted.run_record, "merge": run.cfg.merge}, kept)  # fmt: skip
+        step["model"] = str(path.relative_to(run.root))
+
+    def finish(self, run: AdaptRun, record: dict[str, Any], scenes: list[Scene]) -> None:
+        pass
+
+
+class Sequential:
+    """Each scene from the network adapted on the scenes before it (a domain's own parameters
+    from where that domain left them), earlier scenes replayed; at the end every scene is
+    scored again (forgetting) and the one network is kept as ``model.pt``."""
+
+    scores_each_scene_on_the_source = False
+
+    def begin(self, run: AdaptRun, scene: Scene, checkpoint: Path, weights: Path) -> Path:
+        if run.cfg.bn in PER_DOMAIN_BN:  # go on from this domain's so far
+            apply_bn_state(run.model, run.domain_bn.get(scene_domain(scene), run.source_bn))
+        return weights
+
+    def replayed(self, earlier: list[list[LabelledFrame]]) -> list[list[LabelledFrame]]:
+        return earlier
+
+    def order_seed(self, k: int) -> int:
+        return k
+
+    def keep(self, run: AdaptRun, step: dict[str, Any], scene: Scene, adapted: Adapted) -> None:
+        pass
+
+    def finish(self, run: AdaptRun, record: dict[str, Any], scenes: list[Scene]) -> None:
+        model, device = run.model, run.device
+        record["final"] = {
+            "scenes": {
+                s.name: score(model, run.val_sets[s.name], device,
+                              run.domain_bn.get(scene_domain(s)))
+                for s in scenes
+            },
+            "source_val": score(model, run.source_val, device),
+        }  # fmt: skip
+        save_model(run.root / MODEL_FILE, model, run.ckpt.backbone, record["config"],
+                   run.domain_bn)  # fmt: skip
+
+
+MODES: dict[str, Mode] = {"independent": Independent(), "sequential": Sequential()}
+
+
 def adapt_scene(
-    run: AdaptRun,
-    k: int,
-    scene: Scene,
-    earlier: list[list[LabelledFrame]],
-    weights: Path,
+    run: AdaptRun, k: int, scene: Scene, earlier: list[list[LabelledFrame]], weights: Path
 ) -> tuple[dict[str, Any], list[LabelledFrame], Path]:
     """Adapt on scene ``k`` for ``cfg.rounds`` rounds; returns its record step, the training
     frames of its last round (for later scenes' replay) and the weights file it ends with."""
-    cfg, model, device = run.cfg, run.model, run.device
+    cfg, mode = run.cfg, MODES[run.cfg.mode]
     start = time.perf_counter()
     domain = scene_domain(scene)
-    train_cfg = run.train_config()
-    per_domain = cfg.bn in PER_DOMAIN_BN
-    if per_domain and cfg.mode == "sequential":  # go on from this domain's so far
-        apply_bn_state(model, run.domain_bn.get(domain, run.source_bn))
-    start_state = {n: v.clone() for n, v in model.state_dict().items()}
+    start_state = {n: v.clone() for n, v in run.model.state_dict().items()}
     val = run.val_sets[scene.name]
-    before = score(model, val, device)
+    before = score(run.model, val, run.device)
     rounds: list[dict[str, Any]] = []
-    seconds = 0.0
-    adapted_bn = None
+    adapted = Adapted(domain, None, {})
     for r in range(cfg.rounds):
         if r:  # relabel with the network just kept, then train again from the scene's start
-            with using_bn(model, adapted_bn):
+            with using_bn(run.model, adapted.bn):
                 label_dir = run.labels_for(k, scene, weights, r)
-            model.load_state_dict(start_state)
+            run.model.load_state_dict(start_state)
         else:
             label_dir = run.labels_for(k, scene, weights, r)
-        split = split_scene(scene, label_dir)
-        trained_ids, held_ids = hold_out(split.train, cfg.holdout, cfg.holdout_gap)
-        if len(trained_ids) < train_cfg.batch_size:
-            raise InputError(
-                f"{scene.root}: {len(trained_ids)} labelled training frames in {label_dir} "
-                f"(frames before the validation part, {len(held_ids)} more held out); adapting "
-                f"needs at least {train_cfg.batch_size} (the batch size)"
-            )
-        current = scene_frames(scene, trained_ids, label_dir)
-        held = scene_frames(scene, held_ids, label_dir)
-        teacher = score_teacher(model, current, device)  # the network as this round starts
-        pool = replay_pool(earlier if cfg.mode == "sequential" else [], run.source_frames,
-                           cfg.replay)  # fmt: skip
-        quality = None
-        if cfg.pixel_weight == "confidence":
-            quality = confidence_quality(label_dir, cfg.relabelled_weight)
-        dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed,
-                                      quality=quality, mix_pool=len(current))  # fmt: skip
-        if cfg.bn == "blend":  # the scene's statistics, once, on its full training frames
-            images = [dataset.raw(i)[0] for i in range(len(current))]  # unaugmented
-            batches = image_batches(images, train_cfg.batch_size, device)
-            settle_statistics(model, batches, cfg.stats_share)
-        # Independent scenes train as if each came first: same order as adapting it alone.
-        order_seed = k if cfg.mode == "sequential" else 0
-        plan = mixed_plan(len(current), len(pool), cfg.replay.mix, train_cfg.seed, order_seed)
-        target = checkpoint_path(run.root, k, scene.name, r)
-        run_record = {
-            "adapt": trained_settings(cfg),
-            "position": k,
-            "scene": str(scene.root.resolve()),
-            "scene_id": scene_id(scene),
-            "labels": str(label_dir.resolve()),
-            "init": str(weights.resolve()),
-            "replay_frames": len(pool),
-        }
-        if r:
-            run_record["round"] = r + 1
-        run_record.update(trained_on(scene, label_dir, target))
-        drop_if_stale(target, run_record)
-        routing = None
-        if per_domain and pool:  # replay frames keep their own domain's statistics
-            stored = {SOURCE: run.source_bn, **run.domain_bn}
-            routing = replay_routing(len(current), pool, set(run.source_frames), domain, stored)
-        selection = None
-        if held:  # choose by agreement with the held-out labels (GT-free)
-            selection = Selection(partial(agreement, samples=held, device=device),
-                                  cfg.select_margin, cfg.fallback)  # fmt: skip
-        result = fit(model, dataset, train_cfg, run.ckpt.backbone, target, plan=plan,
-                     run_config=run_record, routing=routing,
-                     learning_rates=run.learning_rates(), penalty=run.penalty(),
-                     selection=selection)  # fmt: skip
-        seconds += sum(h["train_seconds"] for h in result.history)
-        choice = chosen(result.history, len(held))
-        trained = None
-        if cfg.merge < 1:  # score the trained end too, then keep the network part of the way
-            trained = {"after": score(model, val, device)}
-            if cfg.mode == "independent":
-                own = run.source_bn if per_domain else None
-                trained["source_val_after"] = score(model, run.source_val, device, own)
-            model.load_state_dict(merge_state(start_state, model.state_dict(), cfg.merge))
-        if per_domain:  # keep the domain's own set, give the model back the source's
-            adapted_bn = run.domain_bn[domain] = bn_state(model, run.params)
-            apply_bn_state(model, run.source_bn)
-        after = score(model, val, device, adapted_bn)
-        label_miou = teacher["label_miou"]
-        rounds.append({
-            "round": r + 1,
-            "labels": str(label_dir),
-            "train_frames": len(current),
-            **teacher,
-            "teacher_margin": None if None in (label_miou, before) else label_miou - before,
-            "after": after,
-            "gain": None if None in (after, before) else after - before,
-            "loss": [h["loss"] for h in result.history],
-            "checkpoint": str(target.relative_to(run.root)),
-            "trained": trained,
-            **choice,
-        })  # fmt: skip
+        one, current, split, adapted = train_round(
+            run, mode, k, scene, r, label_dir, earlier, weights, before, start_state
+        )
+        rounds.append(one)
         if r + 1 < cfg.rounds:  # the kept network's file keys the next round's labels
-            weights = save_model(round_model_path(run.root, k, scene.name, r), model,
-                                 run.ckpt.backbone, run_record,
-                                 {domain: adapted_bn} if adapted_bn else {})  # fmt: skip
+            kept = {domain: adapted.bn} if adapted.bn else {}
+            weights = save_model(round_model_path(run.root, k, scene.name, r), run.model,
+                                 run.ckpt.backbone, adapted.run_record, kept)  # fmt: skip
     last = rounds[-1]
     step = {
-        "scene": scene.name,
-        "scene_id": scene_id(scene),
-        "position": k,
-        "labels": last["labels"],
-        "train_frames": last["train_frames"],
-        "replay_frames": len(pool),
-        "val_frames": len(split.val),
+        "scene": scene.name, "scene_id": scene_id(scene), "position": k,
+        "labels": last["labels"], "train_frames": last["train_frames"],
+        "replay_frames": last["replay_frames"], "val_frames": len(split.val),
         "label_miou": last["label_miou"],
-        "teacher_margin_covered": last["teacher_margin_covered"],
-        "domain": domain,
-        "before": before,
-        "after": last["after"],
-        "loss": last["loss"],
-        "train_seconds": seconds,
-        "seconds": time.perf_counter() - start,
-        "checkpoint": last["checkpoint"],
-        "merge": cfg.merge,
-        "trained": last["trained"],
-        "kept": last["kept"],
-        "rounds": rounds,
-    }
-    if cfg.mode == "independent":  # each scene's model is its own: score and keep it here
-        step["source_val_after"] = score(model, run.source_val, device)
-        if adapted_bn is not None:  # the same run under --bn adapt: adapted statistics
-            step["source_val_after_adapted_bn"] = score(model, run.source_val, device, adapted_bn)
-        step["model"] = str(
-            save_model(run.root / MODELS_DIR / f"{scene.name}.pt", model, run.ckpt.backbone,
-                       {**run_record, "merge": cfg.merge},
-                       {domain: adapted_bn} if adapted_bn else {}).relative_to(run.root)
-        )  # fmt: skip
+        "teacher_margin_covered": last["teacher_margin_covered"], "domain": domain,
+        "before": before, "after": last["after"], "loss": last["loss"],
+        "train_seconds": sum(one["train_seconds"] for one in rounds),
+        "seconds": time.perf_counter() - start, "checkpoint": last["checkpoint"],
+        "merge": cfg.merge, "trained": last["trained"], "kept": last["kept"],
+        "rounds": [{k: v for k, v in one.items() if k not in ROUND_ONLY} for one in rounds],
+    }  # fmt: skip
+    mode.keep(run, step, scene, adapted)
     return step, current, checkpoint_path(run.root, k, scene.name, cfg.rounds - 1)
+
+
+ROUND_ONLY = ("replay_frames", "train_seconds")
+"""What a round hands to its scene's step but does not record itself."""
+
+
+def train_round(
+    run: AdaptRun,
+    mode: Mode,
+    k: int,
+    scene: Scene,
+    r: int,
+    label_dir: Path,
+    earlier: list[list[LabelledFrame]],
+    weights: Path,
+    before: float | None,
+    start_state: dict[str, torch.Tensor],
+) -> tuple[dict[str, Any], list[LabelledFrame], SceneSplit, Adapted]:
+    """One round of scene ``k`` on the labels of ``label_dir``: train (resuming its
+    checkpoint), keep the domain's parameters, score; returns the round's record, its training
+    frames, the scene's split and what it adapted."""
+    cfg, model, device = run.cfg, run.model, run.device
+    train_cfg = run.train_config()
+    per_domain = cfg.bn in PER_DOMAIN_BN
+    domain = scene_domain(scene)
+    split = split_scene(scene, label_dir)
+    trained_ids, held_ids = hold_out(split.train, cfg.holdout, cfg.holdout_gap)
+    if len(trained_ids) < train_cfg.batch_size:
+        raise InputError(
+            f"{scene.root}: {len(trained_ids)} labelled training frames in {label_dir} "
+            f"(frames before the validation part, {len(held_ids)} more held out); adapting "
+            f"needs at least {train_cfg.batch_size} (the batch size)"
+        )
+    current = scene_frames(scene, trained_ids, label_dir)
+    held = scene_frames(scene, held_ids, label_dir)
+    teacher = score_teacher(model, current, device)  # the network as this round starts
+    pool = replay_pool(mode.replayed(earlier), run.source_frames, cfg.replay)
+    quality = None
+    if cfg.pixel_weight == "confidence":
+        quality = confidence_quality(label_dir, cfg.relabelled_weight)
+    dataset = SegmentationDataset(current + pool, cfg.augment, seed=train_cfg.seed,
+                                  quality=quality, mix_pool=len(current))  # fmt: skip
+    if cfg.bn == "blend":  # the scene's statistics, once, on its full training frames
+        images = [dataset.raw(i)[0] for i in range(len(current))]  # unaugmented
+        batches = image_batches(images, train_cfg.batch_size, device)
+        settle_statistics(model, batches, cfg.stats_share)
+    plan = mixed_plan(len(current), len(pool), cfg.replay.mix, train_cfg.seed, mode.order_seed(k))
+    target = checkpoint_path(run.root, k, scene.name, r)
+    run_record = {
+        "adapt": trained_settings(cfg),
+        "position": k,
+        "scene": str(scene.root.resolve()),
+        "scene_id": scene_id(scene),
+        "labels": str(label_dir.resolve()),
+        "init": str(weights.resolve()),
+        "replay_frames": len(pool),
+    }
+    if r:
+        run_record["round"] = r + 1
+    run_record.update(trained_on(scene, label_dir, target))
+    drop_if_stale(target, run_record)
+    routing = None
+    if per_domain and pool:  # replay frames keep their own domain's statistics
+        stored = {SOURCE: run.source_bn, **run.domain_bn}
+        routing = replay_routing(len(current), pool, set(run.source_frames), domain, stored)
+    selection = None
+    if held:  # choose by agreement with the held-out labels (GT-free)
+        selection = Selection(partial(agreement, samples=held, device=device),
+                              cfg.select_margin, cfg.fallback)  # fmt: skip
+    result = fit(model, dataset, train_cfg, run.ckpt.backbone, target, plan=plan,
+                 run_config=run_record, routing=routing,
+                 learning_rates=run.learning_rates(), penalty=run.penalty(),
+                 selection=selection)  # fmt: skip
+    trained = None
+    if cfg.merge < 1:  # score the trained end too, then keep the network part of the way
+        trained = {"after": score(model, run.val_sets[scene.name], device)}
+        if mode.scores_each_scene_on_the_source:
+            own = run.source_bn if per_domain else None
+            trained["source_val_after"] = score(model, run.source_val, device, own)
+        model.load_state_dict(merge_state(start_state, model.state_dict(), cfg.merge))
+    adapted_bn = None
+    if per_domain:  # keep the domain's own set, give the model back the source's
+        adapted_bn = run.domain_bn[domain] = bn_state(model, run.params)
+        apply_bn_state(model, run.source_bn)
+    after = score(model, run.val_sets[scene.name], device, adapted_bn)
+    label_miou = teacher["label_miou"]
+    one = {
+        "round": r + 1,
+        "labels": str(label_dir),
+        "train_frames": len(current),
+        **teacher,
+        "teacher_margin": None if None in (label_miou, before) else label_miou - before,
+        "after": after,
+        "gain": None if None in (after, before) else after - before,
+        "loss": [h["loss"] for h in result.history],
+        "checkpoint": str(target.relative_to(run.root)),
+        "trained": trained,
+        **chosen(result.history, len(held)),
+        "replay_frames": len(pool),
+        "train_seconds": sum(h["train_seconds"] for h in result.history),
+    }
+    return one, current, split, Adapted(domain, adapted_bn, run_record)
 
 
 CONTENT_KEYS = ("labels_content", "images_content")
@@ -441,7 +544,7 @@ def adapt_sequence(
 ) -> dict[str, Any]:
     """Adapt ``checkpoint`` on ``scene_dirs`` in order; writes ``OUT/adapt.json`` (see module).
 
-    ``cfg``'s recipe fills what it leaves unset (:meth:`AdaptConfig.resolved`). ``source_train``
+    ``cfg`` is checked first (:meth:`AdaptConfig.validate`). ``source_train``
     feeds replay and ``source_val`` scores forgetting; None takes the scenes the checkpoint's
     record names. ``executor`` labels the scenes (see :func:`parallel_labelling`)."""
     root = Path(out)
@@ -499,10 +602,9 @@ def adapt_sequence(
     }
     earlier: list[list[LabelledFrame]] = []
     weights = Path(checkpoint)
+    mode = MODES[cfg.mode]
     for k, scene in enumerate(scenes):
-        if cfg.mode == "independent":
-            model.load_state_dict(run.source_weights)
-            weights = Path(checkpoint)
+        weights = mode.begin(run, scene, Path(checkpoint), weights)
         step, current, weights = adapt_scene(run, k, scene, earlier, weights)
         record["steps"].append(step)
         record["summary"] = summarize(record)
@@ -510,15 +612,7 @@ def adapt_sequence(
         if on_scene is not None:
             on_scene(step)
         earlier.append(current)
-    if cfg.mode == "sequential":
-        record["final"] = {
-            "scenes": {
-                s.name: score(model, val_sets[s.name], device, run.domain_bn.get(scene_domain(s)))
-                for s in scenes
-            },
-            "source_val": score(model, run.source_val, device),
-        }
-        save_model(root / MODEL_FILE, model, ckpt.backbone, record["config"], run.domain_bn)
+    mode.finish(run, record, scenes)
     record["summary"] = summarize(record)
     write_json(root / RECORD_FILE, record)
     return record
