@@ -14,8 +14,8 @@ import torch
 from conftest import write_coloured_scene
 from mapsam.adaptation.config import AdaptConfig, ReplayConfig, recipe
 from mapsam.adaptation.layout import RECORD_FILE, checkpoint_path
-from mapsam.adaptation.record import score, score_teacher
 from mapsam.adaptation.replay import mixed_plan, replay_pool, spread
+from mapsam.adaptation.scores import score, score_teacher
 from mapsam.adaptation.sequence import adapt_sequence
 from mapsam.cli import main
 from mapsam.data import Scene
@@ -569,7 +569,7 @@ def test_independent_mode_with_mix_replays_source_frames_only(inputs, tmp_path):
 
 def test_independent_network_is_kept_half_way_to_the_trained_weights(inputs, tmp_path):
     from mapsam.adaptation.layout import MODELS_DIR
-    from mapsam.adaptation.record import trained_end
+    from mapsam.adaptation.scores import trained_end
     from mapsam.report.adaptation import adaptation_table
 
     scenes, source, labels_run, ckpt = inputs

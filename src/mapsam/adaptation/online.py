@@ -36,7 +36,7 @@ from torch import nn
 
 from mapsam import labels as nyu40
 from mapsam.adaptation.config import OnlineConfig, OnlineRunConfig
-from mapsam.adaptation.record import TeacherTally
+from mapsam.adaptation.scores import TeacherTally
 from mapsam.data.frame import Frame
 from mapsam.errors import InputError
 from mapsam.evaluation import ConfusionMatrix
@@ -88,7 +88,7 @@ class OnlineStatus:
     """The training labels' mIoU (%) on the pixels they cover."""
     keyframe_live_miou_covered: float | None = None
     """The live model's on the same pixels: the teacher's margin without the pixels the young
-    map has not seen (:class:`mapsam.adaptation.record.TeacherTally`)."""
+    map has not seen (:class:`mapsam.adaptation.scores.TeacherTally`)."""
 
     def line(self) -> str:
         parts = [

@@ -38,8 +38,8 @@ from mapsam.adaptation.layout import (
     checkpoint_path,
     round_model_path,
 )
-from mapsam.adaptation.record import agreement, score, score_teacher, summarize
 from mapsam.adaptation.replay import mixed_plan, replay_pool
+from mapsam.adaptation.scores import agreement, score, score_teacher, summarize
 from mapsam.adaptation.weight_merge import merge_state
 from mapsam.config import to_dict
 from mapsam.data.fingerprint import HASH_CACHE, hashed_digest, scene_id

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from mapsam.adaptation.record import trained_end
+from mapsam.adaptation.scores import trained_end
 from mapsam.report import panels
 from mapsam.report.figures import figure_png
 from mapsam.report.tables import Table

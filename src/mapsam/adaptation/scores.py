@@ -1,4 +1,4 @@
-"""The adaptation run's record: scores of networks and labels, and the summary over scenes.
+"""Scores of an adaptation run: of networks and labels, and the summary over scenes.
 
 Every gain stands beside the teacher's margin (the training labels' mIoU minus the network's
 before adapting): a scene can only gain where its labels are better than the network they teach.
