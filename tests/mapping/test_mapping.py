@@ -11,13 +11,18 @@ import pytest
 import torch
 
 from mapsam import labels as nyu40
-from mapsam.bench.mapping import box_surface_points
 from mapsam.errors import InputError
 from mapsam.mapping import MapConfig, SemanticMap
 from mapsam.mapping.blocks import BlockGrid, Field
 from mapsam.mapping.mesh import Mesh
 from mapsam.mapping.semantics import RENORM_AT
-from mapsam.testing.analytic_scene import furnished_room, look_at, orbit_poses, pinhole
+from mapsam.testing.analytic_scene import (
+    box_surface_points,
+    furnished_room,
+    look_at,
+    orbit_poses,
+    pinhole,
+)
 
 SIZE = (96, 72)
 K = pinhole(SIZE)

@@ -30,6 +30,7 @@ from mapsam.device import pick_device
 from mapsam.mapping.blocks import INITIAL_BLOCKS
 from mapsam.mapping.config import MapConfig
 from mapsam.mapping.semantic_map import SemanticMap
+from mapsam.testing.analytic_scene import box_surface_points
 
 ROOM_FOR_MEMORY = (10.0, 10.0, 3.0)
 OPEN3D_BLOCKS = 20000
@@ -210,20 +211,6 @@ def room_memory(voxel_size: float = 0.03, room: tuple = ROOM_FOR_MEMORY) -> dict
         "allocated_gib": stats["allocated_bytes"] / 2**30,
         "dense_gib": stats["dense_bytes"] / 2**30,
     }
-
-
-def box_surface_points(room: tuple[float, float, float], spacing: float) -> np.ndarray:
-    """Points on the six faces of the box ``[0, room]``, ``spacing`` apart."""
-    axes = [np.arange(0, r + 1e-9, spacing) for r in room]
-    faces = []
-    for a in range(3):
-        b, c = [i for i in range(3) if i != a]
-        gb, gc = np.meshgrid(axes[b], axes[c], indexing="ij")
-        for value in (0.0, room[a]):
-            pts = np.empty((gb.size, 3))
-            pts[:, a], pts[:, b], pts[:, c] = value, gb.ravel(), gc.ravel()
-            faces.append(pts)
-    return np.concatenate(faces)
 
 
 def _bench_one(

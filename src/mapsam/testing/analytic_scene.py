@@ -142,3 +142,17 @@ def pinhole(size: Size, fov_deg: float = 60.0) -> np.ndarray:
     w, h = size
     f = 0.5 * w / np.tan(np.radians(fov_deg) / 2)
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def box_surface_points(room: tuple[float, float, float], spacing: float) -> np.ndarray:
+    """Points on the six faces of the box ``[0, room]``, ``spacing`` apart."""
+    axes = [np.arange(0, r + 1e-9, spacing) for r in room]
+    faces = []
+    for a in range(3):
+        b, c = [i for i in range(3) if i != a]
+        gb, gc = np.meshgrid(axes[b], axes[c], indexing="ij")
+        for value in (0.0, room[a]):
+            pts = np.empty((gb.size, 3))
+            pts[:, a], pts[:, b], pts[:, c] = value, gb.ravel(), gc.ravel()
+            faces.append(pts)
+    return np.concatenate(faces)
