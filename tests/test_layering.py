@@ -9,6 +9,7 @@ system, not from the design."""
 from __future__ import annotations
 
 import ast
+from collections.abc import Callable
 from pathlib import Path
 
 import mapsam
@@ -56,14 +57,19 @@ def _layer(module: str) -> str:
     return parts[1] if len(parts) > 1 else ""
 
 
-def test_lower_layers_import_nothing_above_them():
-    arrows = [
+def _arrows(allowed: Callable[[str, str], bool]) -> list[str]:
+    """Every import ``module:line -> target`` that ``allowed(module's layer, target's layer)``
+    refuses."""
+    return [
         f"{module}:{line} -> {target}"
         for module, targets in _graph().items()
-        if _layer(module) in LOWER
         for target, line in targets
-        if _layer(target) in UPPER
+        if not allowed(_layer(module), _layer(target))
     ]
+
+
+def test_lower_layers_import_nothing_above_them():
+    arrows = _arrows(lambda source, target: source not in LOWER or target not in UPPER)
     assert not arrows, "lower layers import upper ones:\n" + "\n".join(arrows)
 
 
@@ -71,48 +77,26 @@ def test_stage_libraries_stand_on_data_alone():
     """data reads scenes and knows no stage; segmentation, mapping and refinement each build on
     data (and the shared helpers), never on one another."""
     stages = ("segmentation", "mapping", "refinement")
-    arrows = [
-        f"{module}:{line} -> {target}"
-        for module, targets in _graph().items()
-        if _layer(module) in LOWER
-        for target, line in targets
-        if _layer(target) in stages and _layer(target) != _layer(module)
-    ]
+    arrows = _arrows(
+        lambda source, target: source not in LOWER or target not in stages or target == source
+    )
     assert not arrows, "a stage library imports another stage:\n" + "\n".join(arrows)
 
 
 def test_only_the_cli_imports_the_benches():
-    arrows = [
-        f"{module}:{line} -> {target}"
-        for module, targets in _graph().items()
-        if _layer(module) not in ("bench", "cli")
-        for target, line in targets
-        if _layer(target) == "bench"
-    ]
+    arrows = _arrows(lambda source, target: target != "bench" or source in ("bench", "cli"))
     assert not arrows, "product modules import mapsam.bench:\n" + "\n".join(arrows)
 
 
 def test_the_benches_import_nothing_from_the_cli():
     """The CLI dispatches to the benches; a bench that reached back into a command would run
     the command's code under the bench's name (the library holds what both run)."""
-    arrows = [
-        f"{module}:{line} -> {target}"
-        for module, targets in _graph().items()
-        if _layer(module) in ("bench", "testing")
-        for target, line in targets
-        if _layer(target) == "cli"
-    ]
+    arrows = _arrows(lambda source, target: source not in ("bench", "testing") or target != "cli")
     assert not arrows, "benches import the CLI:\n" + "\n".join(arrows)
 
 
 def test_only_tests_and_benches_use_the_testing_fixtures():
-    arrows = [
-        f"{module}:{line} -> {target}"
-        for module, targets in _graph().items()
-        if _layer(module) not in ("bench", "testing")
-        for target, line in targets
-        if _layer(target) == "testing"
-    ]
+    arrows = _arrows(lambda source, target: target != "testing" or source in ("bench", "testing"))
     assert not arrows, "product modules import mapsam.testing:\n" + "\n".join(arrows)
 
 
