@@ -118,7 +118,7 @@ BN_LR_HELP = (
 HEAD_LR_HELP = "learning rate of the decoder head under --train-params bn-head"
 
 
-def recipe_help() -> str:
+def _recipe_help() -> str:
     """Every recipe in a sentence, for the help of ``--recipe``."""
     return "; ".join(f"{name}: {summary}" for name, summary in RECIPE_SUMMARIES.items())
 
@@ -132,7 +132,7 @@ class AdaptConfig:
     from."""
 
     recipe: str = option(
-        DEFAULT_RECIPE, "the recipe the other flags start from: " + recipe_help(),
+        DEFAULT_RECIPE, "the recipe the other flags start from: " + _recipe_help(),
         choices=tuple(RECIPE_SUMMARIES),
     )  # fmt: skip
     mode: AdaptMode = option(

@@ -62,7 +62,10 @@ def build_parser(command: str | None = None, stage: str | None = "*") -> argpars
     for name, module_name in COMMANDS.items():
         module = importlib.import_module(module_name)
         if command in (name, "*"):
-            module.register(sub, stage) if name == "bench" else module.register(sub)
+            if name == "bench":  # only the bench named is loaded
+                module.register(sub, stage)
+            else:
+                module.register(sub)
             if name in ADOPTING:
                 sub.choices[name].add_argument(
                     "--adopt",

@@ -18,7 +18,9 @@ HELP = (
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from mapsam.adaptation.config import DEFAULT_RECIPE, RECIPES, AdaptConfig, recipe_help
+    import dataclasses
+
+    from mapsam.adaptation.config import DEFAULT_RECIPE, RECIPES, AdaptConfig
     from mapsam.config import add_arguments
     from mapsam.pipeline.executor import ExecutorConfig
 
@@ -42,9 +44,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="source validation scenes, scored for forgetting (default: from the record)",
     )
+    # the recipe itself is no override: its flag is the field's, with a plain default
+    recipe_field = next(f for f in dataclasses.fields(AdaptConfig) if f.name == "recipe")
     p.add_argument(
         "--recipe", default=DEFAULT_RECIPE, choices=tuple(RECIPES),
-        help=f"the recipe the other flags start from: {recipe_help()} (default: %(default)s)",
+        help=f"{recipe_field.metadata['help']} (default: %(default)s)",
     )  # fmt: skip
     # a flag not given keeps the --recipe's value; the help shows the default recipe's
     unset = "unless --recipe sets another"
